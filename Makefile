@@ -1,0 +1,49 @@
+# Set-up and checks for a fresh machine. `make demo` and `make test` create .venv and install
+# what is missing; a stamp file keeps them quick once everything is in place.
+
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.clutterscope-installed
+# The CPU build of torch that this kind of machine keeps on disk; installing it first stops pip
+# from resolving a bare `torch` requirement to a multi-GB CUDA build.
+TORCH  ?= torch==2.13.0
+PACKAGES := orchestrator plugins drivers perception detectors planners sim
+
+.PHONY: all demo test lint format typecheck-view clean
+
+all: test
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet $(TORCH)
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+# mypy and import-linter cannot follow the editable install's import hook, which maps the
+# top-level folders into `clutterscope.*`; they read this symlink view instead.
+typecheck-view:
+	@mkdir -p .typecheck/clutterscope
+	@for p in $(PACKAGES); do ln -sfn ../../$$p .typecheck/clutterscope/$$p; done
+
+lint: $(STAMP) typecheck-view
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy -p clutterscope
+	PYTHONPATH=.typecheck $(BIN)/lint-imports
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+test: lint
+	$(BIN)/python -m pytest
+
+demo: $(STAMP)
+	$(BIN)/clutterscope demo
+
+clean:
+	rm -rf $(VENV) .typecheck .pytest_cache .mypy_cache .ruff_cache build *.egg-info

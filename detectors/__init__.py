@@ -1,0 +1,40 @@
+"""Spectral anomaly detectors and the `Scene` data contract they are written against.
+
+Public API for plugin authors::
+
+    from clutterscope.detectors import Scene, BaseDetector, NotFittedError
+"""
+
+from ._base import BaseDetector, Detector, NotFittedError, detector_parameters
+from ._io import (
+    SCENE_SUFFIXES,
+    LoadedScene,
+    SceneLoadError,
+    find_scenes,
+    load_scene,
+    load_truth,
+    save_scene,
+)
+from ._metrics import DetectionMetrics, detection_metrics
+from ._rx import RXDetector
+from ._scene import CameraIntrinsics, Scene, SceneError
+
+__all__ = [
+    "SCENE_SUFFIXES",
+    "BaseDetector",
+    "CameraIntrinsics",
+    "DetectionMetrics",
+    "Detector",
+    "LoadedScene",
+    "NotFittedError",
+    "RXDetector",
+    "Scene",
+    "SceneError",
+    "SceneLoadError",
+    "detection_metrics",
+    "detector_parameters",
+    "find_scenes",
+    "load_scene",
+    "load_truth",
+    "save_scene",
+]

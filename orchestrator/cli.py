@@ -1,0 +1,339 @@
+"""The `clutterscope` command line.
+
+Every command is a function `_cmd_<name>(args) -> int`. Bad input is a `UserError`: one line
+on stderr (`clutterscope: error: ...`) and exit status 2, never a traceback. Progress goes to
+stderr (rich), results to stdout, `--json` results as exactly one JSON document on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from ._errors import UserError
+
+__all__ = ["main"]
+
+logger = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr (argparse prints the usage too)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"clutterscope: error: {message} (see {self.prog} --help)\n")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the process exit status."""
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.verbose)
+    handler: Callable[[argparse.Namespace], int] | None = getattr(args, "handler", None)
+    if handler is None:
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    try:
+        return handler(args)
+    except UserError as exc:
+        print(f"clutterscope: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("clutterscope: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        # A bug or an environment failure, not bad input: still one line for the user, with
+        # the traceback in the log at -v.
+        logger.debug("unhandled error", exc_info=True)
+        print(f"clutterscope: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    from importlib.metadata import version
+
+    parser = _Parser(
+        prog="clutterscope",
+        description="Find foreign material hidden in clutter with a hyperspectral workcell.",
+    )
+    parser.add_argument("--version", action="version", version=version("clutterscope"))
+    parser.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)"
+    )
+    commands = parser.add_subparsers(title="commands", metavar="COMMAND")
+
+    plugins = commands.add_parser(
+        "plugins", help="list detectors, planners and drivers, and broken plugins"
+    )
+    plugins.add_argument("--json", action="store_true", help="print one JSON object")
+    plugins.set_defaults(handler=_cmd_plugins)
+
+    detect = commands.add_parser("detect", help="score one scene with a detector")
+    detect.add_argument(
+        "path", type=Path, help="scene: ENVI .hdr, benchmark .mat, .npy cube, or scene folder"
+    )
+    _detector_options(detect)
+    detect.add_argument("--truth", type=Path, help="ground-truth mask (.npy, .png, .mat map)")
+    detect.add_argument(
+        "--out", type=Path, help="folder for scores.npy, heatmap.png, result.json "
+        "(default: ./detect-<scene>-<detector>)"
+    )  # fmt: skip
+    detect.add_argument("--json", action="store_true", help="print one JSON object")
+    detect.set_defaults(handler=_cmd_detect)
+
+    evaluate = commands.add_parser("evaluate", help="score many scenes and report their AUCs")
+    evaluate.add_argument("sources", type=Path, nargs="+", metavar="DIR_OR_FILES")
+    _detector_options(evaluate)
+    evaluate.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluate.set_defaults(handler=_cmd_evaluate)
+
+    demo = commands.add_parser("demo", help="run the main job once and summarise it")
+    demo.add_argument("--seed", type=int, default=0, help="random seed of the generated scene")
+    demo.add_argument("--out", type=Path, default=Path("runs"), help="run store folder")
+    demo.add_argument("--json", action="store_true", help="print one JSON object")
+    demo.set_defaults(handler=_cmd_demo)
+    return parser
+
+
+def _detector_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--detector", default="rx", help="detector name (default: rx)")
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="detector parameter; VALUE is read as JSON where it parses, else as a string",
+    )
+
+
+def _setup_logging(verbosity: int) -> None:
+    level = logging.WARNING if verbosity == 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+
+# --- commands -----------------------------------------------------------------------------
+
+
+def _cmd_plugins(args: argparse.Namespace) -> int:
+    from clutterscope.plugins import load_registry
+
+    registry = load_registry()
+    entries = registry.entries()
+    conflicts = registry.conflicts()
+    if args.json:
+        document = {
+            "plugins": [e.to_dict() for e in entries],
+            "broken": [b.to_dict() for b in registry.broken],
+            "conflicts": [
+                {
+                    "kind": group[0].kind,
+                    "name": group[0].key,
+                    "distributions": [e.distribution for e in group],
+                }
+                for group in conflicts
+            ],
+        }
+        _print_json(document)
+        return EXIT_OK
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    table = Table(title="clutterscope plugins")
+    for column in ("kind", "name", "distribution", "plugin", "class"):
+        table.add_column(column)
+    for entry in entries:
+        info = entry.to_dict()
+        table.add_row(
+            entry.kind,
+            entry.key,
+            f"{entry.distribution} {entry.version}".strip(),
+            entry.plugin,
+            info["class"],
+        )
+    console.print(table)
+    for group in conflicts:
+        claimants = " and ".join(e.distribution for e in group)
+        console.print(
+            f"[red]conflict[/red]: {group[0].kind} {group[0].key!r} claimed by {claimants}"
+        )
+    for broken in registry.broken:
+        console.print(
+            f"[red]broken[/red]: {broken.distribution} ({broken.plugin}): {broken.error}",
+            markup=True,
+            highlight=False,
+        )
+    return EXIT_OK
+
+
+def _cmd_detect(args: argparse.Namespace) -> int:
+    from clutterscope.plugins import load_registry
+
+    from ._offline import detect, parse_params
+
+    params = parse_params(args.param)
+    out = args.out or Path(f"detect-{args.path.stem or 'scene'}-{args.detector}")
+    registry = load_registry()
+    with _status(f"{args.detector} on {args.path}", enabled=not args.json):
+        result = detect(
+            registry,
+            args.path,
+            detector=args.detector,
+            params=params,
+            truth_path=args.truth,
+            out_dir=out,
+        )
+    if args.json:
+        _print_json(result.to_dict())
+        return EXIT_OK
+    height, width, bands = result.shape
+    size = f"{height} x {width} x {bands}"
+    print(f"{result.detector} on {result.scene}: {size} in {result.seconds:.3f} s")
+    if result.auc_roc is not None:
+        print(f"AUC ROC {result.auc_roc:.4f}   AUC PR {result.auc_pr:.4f}")
+    print(f"scores: {result.scores_path}\nheatmap: {result.heatmap_path}")
+    return EXIT_OK
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from clutterscope.plugins import load_registry
+
+    from ._offline import evaluate, parse_params
+
+    params = parse_params(args.param)
+    registry = load_registry()
+    progress = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+    with progress:
+        task = progress.add_task(args.detector, total=None)
+
+        def report(path: Path, done: int, total: int) -> None:
+            progress.update(
+                task, total=total, completed=done, description=f"{args.detector}: {path.name}"
+            )
+
+        result = evaluate(
+            registry, args.sources, detector=args.detector, params=params, on_progress=report
+        )
+    if args.json:
+        _print_json(result.to_dict())
+        return EXIT_OK
+    table = Table(title=f"{result.detector}: {len(result.scenes)} scenes")
+    for column, justify in (("scene", "left"), ("shape", "left"), ("AUC ROC", "right"),
+                            ("AUC PR", "right"), ("seconds", "right")):  # fmt: skip
+        table.add_column(column, justify=justify, overflow="fold")  # type: ignore[arg-type]
+    roots = [s for s in args.sources if s.is_dir()]
+    for row in result.scenes:
+        table.add_row(
+            _relative(row.scene, roots),
+            " x ".join(map(str, row.shape)),
+            f"{row.auc_roc:.4f}",
+            f"{row.auc_pr:.4f}",
+            f"{row.seconds:.3f}",
+        )
+    if result.scenes:
+        table.add_section()
+        table.add_row(
+            "[bold]mean", "", f"{result.mean_auc_roc:.4f}", f"{result.mean_auc_pr:.4f}", ""
+        )
+    console = Console()
+    console.print(table)
+    for path, why in result.skipped:
+        console.print(f"skipped {path}: {why}", highlight=False)
+    return EXIT_OK
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from clutterscope.detectors import save_scene
+    from clutterscope.detectors.testing import make_planted_scene
+    from clutterscope.plugins import load_registry
+
+    from ._offline import detect
+
+    run = args.out / time.strftime(f"demo-%Y%m%d-%H%M%S-seed{args.seed}")
+    scene, truth = make_planted_scene(
+        height=240, width=320, bands=96, n_anomalies=12, anomaly_size=6, seed=args.seed
+    )
+    with _status("generating a scene with planted anomalies", enabled=not args.json):
+        scene_dir = save_scene(scene, run / "scene", truth=truth)
+    registry = load_registry()
+    with _status("detecting with rx", enabled=not args.json):
+        result = detect(registry, scene_dir, detector="rx", out_dir=run / "rx")
+    summary: dict[str, Any] = {
+        "run": str(run),
+        "scene": str(scene_dir),
+        "detector": result.detector,
+        "shape": list(result.shape),
+        "seconds": round(result.seconds, 4),
+        "auc_roc": result.auc_roc,
+        "auc_pr": result.auc_pr,
+        "heatmap": str(result.heatmap_path),
+    }
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"demo: offline detection on a generated {' x '.join(map(str, result.shape))} scene")
+        aucs = f"AUC ROC {result.auc_roc:.4f}, AUC PR {result.auc_pr:.4f}"
+        print(f"  rx: {aucs}, {result.seconds:.3f} s")
+        print(f"  heatmap: {result.heatmap_path}\n  run folder: {run}")
+    return EXIT_OK
+
+
+# --- helpers ------------------------------------------------------------------------------
+
+
+def _print_json(document: dict[str, Any]) -> None:
+    print(json.dumps(document, indent=2))
+
+
+def _relative(path: Path, roots: Sequence[Path]) -> str:
+    for root in roots:
+        try:
+            return str(path.relative_to(root))
+        except ValueError:
+            continue
+    return str(path)
+
+
+class _status:  # noqa: N801 - used like a function, as rich's Console.status is
+    """A rich spinner on stderr while a slow step runs (nothing when stderr is not a terminal)."""
+
+    def __init__(self, message: str, *, enabled: bool = True) -> None:
+        self._message = message
+        self._enabled = enabled and sys.stderr.isatty()
+        self._status: Any = None
+
+    def __enter__(self) -> None:
+        if self._enabled:
+            from rich.console import Console
+
+            self._status = Console(stderr=True).status(self._message)
+            self._status.__enter__()
+
+    def __exit__(self, *exc: object) -> None:
+        if self._status is not None:
+            self._status.__exit__(*exc)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,13 @@
+"""clutterscope's own plugins, registered through the same hooks as everyone else's."""
+
+from __future__ import annotations
+
+from .hookspecs import hookimpl
+
+
+@hookimpl
+def clutterscope_detectors() -> list[type]:
+    """The built-in detectors."""
+    from clutterscope.detectors import RXDetector
+
+    return [RXDetector]
