@@ -142,8 +142,8 @@ def find_scenes(root: str | os.PathLike[str]) -> list[Path]:
             found.append(here)
             dirs.clear()  # a scene folder's own cube.hdr is not a separate scene
             continue
-        found.extend(here / f for f in sorted(files) if Path(f).suffix.lower() in SCENE_SUFFIXES)
-    return found
+        found.extend(here / f for f in files if Path(f).suffix.lower() in SCENE_SUFFIXES)
+    return sorted(found)
 
 
 def save_scene(

@@ -202,6 +202,8 @@ def detect(
         scores = np.asarray(instance.score(scene))
     except SceneError as exc:
         raise UserError(f"{path}: {exc}") from exc
+    except ValueError as exc:  # scikit-learn's convention: parameters are validated in fit
+        raise UserError(f"detector {detector!r} on {path}: {exc}") from exc
     seconds = time.perf_counter() - started
     if scores.shape != scene.shape[:2]:
         raise RuntimeError(

@@ -242,7 +242,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     for column, justify in (("scene", "left"), ("shape", "left"), ("AUC ROC", "right"),
                             ("AUC PR", "right"), ("seconds", "right")):  # fmt: skip
         table.add_column(column, justify=justify, overflow="fold")  # type: ignore[arg-type]
-    roots = [s for s in args.sources if s.is_dir()]
+    roots = [s if s.is_dir() else s.parent for s in args.sources]
     for row in result.scenes:
         table.add_row(
             _relative(row.scene, roots),
