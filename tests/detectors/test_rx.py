@@ -45,7 +45,7 @@ def textbook_rx(scene: Scene) -> np.ndarray:
     covariance = centred.T @ centred / len(pixels)
     inverse = np.linalg.pinv(covariance)
     scores = np.full(scene.valid.shape, np.nan)
-    scores[scene.valid] = np.einsum("ij,jk,ik->i", centred, inverse, centred)
+    scores[scene.valid] = ((centred @ inverse) * centred).sum(axis=1)
     return scores
 
 
