@@ -47,6 +47,23 @@ class CameraIntrinsics:
             [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
         )
 
+    def pixel_rays(self) -> npt.NDArray[np.float64]:
+        """Unit ray directions in the camera frame through every pixel centre, (H, W, 3)."""
+        u, v = np.meshgrid(
+            np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64)
+        )
+        rays = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], -1)
+        unit: npt.NDArray[np.float64] = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+        return unit
+
+    def project(self, camera_points: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Project camera-frame points (N, 3) to pixel coordinates (N, 2), (u, v)."""
+        points = np.asarray(camera_points, dtype=np.float64)
+        z = points[:, 2]
+        u = self.fx * points[:, 0] / z + self.cx
+        v = self.fy * points[:, 1] / z + self.cy
+        return np.stack([u, v], axis=-1)
+
     def to_dict(self) -> dict[str, float | int]:
         """A JSON-ready dictionary of the intrinsics."""
         return {

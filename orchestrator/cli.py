@@ -97,6 +97,20 @@ def _build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate.set_defaults(handler=_cmd_evaluate)
 
+    sim = commands.add_parser("sim", help="the simulated workcell")
+    sim_commands = sim.add_subparsers(title="sim commands", metavar="COMMAND")
+    scenarios = sim_commands.add_parser("scenarios", help="list the simulated scenarios")
+    scenarios.add_argument("--json", action="store_true", help="print one JSON object")
+    scenarios.set_defaults(handler=_cmd_sim_scenarios)
+    scan = sim_commands.add_parser(
+        "scan", help="render one scan of a simulated pile as the cell would write it"
+    )
+    scan.add_argument("--scenario", required=True, help="scenario name (see `sim scenarios`)")
+    scan.add_argument("--seed", type=int, default=0, help="pile and noise seed (default 0)")
+    scan.add_argument("--out", type=Path, required=True, help="scan folder to write")
+    scan.add_argument("--json", action="store_true", help="print one JSON object")
+    scan.set_defaults(handler=_cmd_sim_scan)
+
     demo = commands.add_parser("demo", help="run the main job once and summarise it")
     demo.add_argument("--seed", type=int, default=0, help="random seed of the generated scene")
     demo.add_argument("--out", type=Path, default=Path("runs"), help="run store folder")
@@ -260,6 +274,54 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     console.print(table)
     for path, why in result.skipped:
         console.print(f"skipped {path}: {why}", highlight=False)
+    return EXIT_OK
+
+
+def _cmd_sim_scenarios(args: argparse.Namespace) -> int:
+    from clutterscope.sim import list_scenarios
+
+    scenarios = list_scenarios()
+    if args.json:
+        _print_json({"scenarios": [{"name": n, "description": d} for n, d in scenarios]})
+    else:
+        width = max(len(name) for name, _ in scenarios)
+        for name, description in scenarios:
+            print(f"{name:<{width}}  {description}")
+    return EXIT_OK
+
+
+def _cmd_sim_scan(args: argparse.Namespace) -> int:
+    from clutterscope.sim import list_scenarios, write_scan
+
+    from ._offline import staged_output
+
+    names = [name for name, _ in list_scenarios()]
+    if args.scenario not in names:
+        raise UserError(f"unknown scenario {args.scenario!r}; available: {', '.join(names)}")
+    if args.out.exists() and not args.out.is_dir():
+        raise UserError(f"{args.out}: --out must be a directory")
+    started = time.perf_counter()
+    with (
+        _status(f"scanning {args.scenario} (seed {args.seed})", enabled=not args.json),
+        staged_output(args.out) as stage,
+    ):
+        result = write_scan(args.scenario, stage, seed=args.seed)
+    seconds = time.perf_counter() - started
+    summary = {
+        "scenario": args.scenario,
+        "seed": args.seed,
+        "out": str(args.out),
+        "passes": [str(args.out / p.name) for p in result.passes],
+        "dark": str(args.out / result.dark.name),
+        "white": str(args.out / result.white.name),
+        "seconds": round(seconds, 3),
+        "stage_seconds": {k: round(v, 3) for k, v in result.seconds.items()},
+    }
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{args.scenario} (seed {args.seed}): {len(result.passes)} passes in {seconds:.1f} s")
+        print(f"  scan folder: {args.out}")
     return EXIT_OK
 
 

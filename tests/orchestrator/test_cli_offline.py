@@ -167,3 +167,15 @@ def test_evaluate_rx_matches_published_figures_on_the_benchmark(hsi_anomaly_dir,
     found = {Path(r["scene"]).name: r["auc_roc"] for r in result["scenes"]}
     for name, auc in published.items():
         assert abs(found[name] - auc) < 1e-3, name
+
+
+def test_sim_scenarios_lists_the_four_scenarios_of_the_paper(capsys):
+    names = [s["name"] for s in run_json(capsys, "sim", "scenarios")["scenarios"]]
+    assert names == ["blocks", "leaves", "lemons-bags", "lemons-fakes"]
+
+
+def test_sim_scan_of_an_unknown_scenario_is_one_line_and_writes_nothing(tmp_path, capsys):
+    status = main(["sim", "scan", "--scenario", "nope", "--out", str(tmp_path / "scan")])
+    assert status == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    assert not (tmp_path / "scan").exists()

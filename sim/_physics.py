@@ -1,0 +1,563 @@
+"""Rigid-body physics of the simulated cell: a seeded pile on a black mat, ray casts, pushes.
+
+Each :class:`PileWorld` owns its own headless pybullet server (``DIRECT``, CPU only) through a
+``BulletClient``, so several worlds coexist in one process. Objects are collision shapes only:
+the renderer works from ray casts, so no visual shapes or OpenGL are needed.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from ._quiet import c_output_silenced
+
+# pybullet's C core prints its build time on import and "argv[0]=" on connect, straight to the
+# process's stdout, which would corrupt `--json` output; both are silenced at the descriptor.
+with c_output_silenced():
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
+
+from ._camera import DEFAULT_TOF_INTRINSICS, DEFAULT_TOF_POSITION, CameraIntrinsics, look_down_pose
+from ._materials import Material, get_material
+from ._spectra import FloatArray
+
+_log = logging.getLogger(__name__)
+
+IntArray = npt.NDArray[np.int64]
+ShapeKind = Literal["box", "ellipsoid"]
+
+#: Object id of the table and the mat in ground-truth id images.
+TABLE_ID = 0
+#: Object id of the Spectralon white tile.
+WHITE_TILE_ID = 1
+#: Object id of pixels whose ray hits nothing.
+MISS_ID = -1
+#: First object id of pile objects.
+FIRST_OBJECT_ID = 2
+
+#: Thickness of the black mat, m; its top is the working surface.
+MAT_THICKNESS = 0.004
+#: Mat centre (x, y) and size, m.
+MAT_CENTRE = (0.40, 0.0)
+MAT_SIZE = 0.60
+#: Pile centre on the mat, m.
+PILE_CENTRE = (0.40, 0.0)
+#: Spectralon sheet: centre (x, y), size (x, y) and thickness, m. It lies on the mat outside
+#: the pile and spans the middle pass's full swath so every pixel sees it.
+WHITE_TILE_CENTRE = (0.40, -0.245)
+WHITE_TILE_SIZE = (0.30, 0.05)
+WHITE_TILE_THICKNESS = 0.010
+
+_TIME_STEP = 1.0 / 240.0
+_RAY_CHUNK = 16383  # pybullet returns at most MAX_RAY_INTERSECTION_BATCH_SIZE - 1 = 16383 hits
+_SETTLE_SPEED = 0.004  # m/s: below this every body counts as at rest
+_SETTLE_MAX_TIME = 4.0  # s of simulated time
+
+
+@dataclass(frozen=True)
+class _Group:
+    material: str
+    shape: ShapeKind
+    size: tuple[float, float, float]  # box half extents or ellipsoid semi-axes, m
+    count: int
+    size_jitter: float = 0.15
+    mass_density: float = 600.0  # kg/m^3
+
+
+@dataclass(frozen=True)
+class _Scenario:
+    name: str
+    description: str
+    anomalies: tuple[_Group, ...]
+    pure: tuple[_Group, ...]
+    pile_radius: float
+
+
+_SCENARIOS: dict[str, _Scenario] = {
+    s.name: s
+    for s in (
+        _Scenario(
+            "blocks",
+            "Unpainted wooden blocks with partly buried painted blocks and plastic bricks.",
+            anomalies=(
+                _Group("paint_red", "box", (0.015, 0.015, 0.015), 1),
+                _Group("paint_blue", "box", (0.02, 0.012, 0.012), 1),
+                _Group("paint_yellow", "box", (0.015, 0.015, 0.015), 1),
+                _Group("paint_green", "box", (0.02, 0.012, 0.012), 1),
+                _Group("plastic_brick_red", "box", (0.016, 0.008, 0.0095), 2, 0.0, 500.0),
+                _Group("plastic_brick_blue", "box", (0.016, 0.008, 0.0095), 1, 0.0, 500.0),
+            ),
+            pure=(
+                _Group("wood", "box", (0.025, 0.025, 0.025), 10),
+                _Group("wood", "box", (0.04, 0.02, 0.015), 14),
+                _Group("wood", "box", (0.03, 0.015, 0.015), 14),
+            ),
+            pile_radius=0.12,
+        ),
+        _Scenario(
+            "leaves",
+            "Real green leaves (PROSPECT-D) mixed with a few faux plastic leaves.",
+            anomalies=(_Group("plastic_leaf", "box", (0.035, 0.018, 0.002), 5, 0.15, 900.0),),
+            pure=(_Group("leaf", "box", (0.035, 0.018, 0.002), 36, 0.2, 700.0),),
+            pile_radius=0.12,
+        ),
+        _Scenario(
+            "lemons-bags",
+            "Lemons contaminated with small fragments of a white plastic shopping bag.",
+            anomalies=(_Group("plastic_bag", "box", (0.025, 0.02, 0.0015), 6, 0.25, 900.0),),
+            pure=(_Group("lemon_peel", "ellipsoid", (0.036, 0.028, 0.028), 24, 0.08, 950.0),),
+            pile_radius=0.12,
+        ),
+        _Scenario(
+            "lemons-fakes",
+            "Real lemons with visually identical fake lemons and yellow-green limes.",
+            anomalies=(_Group("fake_lemon", "ellipsoid", (0.036, 0.028, 0.028), 4, 0.08, 300.0),),
+            pure=(
+                _Group("lemon_peel", "ellipsoid", (0.036, 0.028, 0.028), 18, 0.08, 950.0),
+                _Group("lime_peel", "ellipsoid", (0.028, 0.025, 0.025), 5, 0.08, 950.0),
+            ),
+            pile_radius=0.12,
+        ),
+    )
+}
+
+
+def list_scenarios() -> list[tuple[str, str]]:
+    """The simulated scenarios of paper.md section 7.
+
+    Returns:
+        ``(name, one-line description)`` pairs; the names are the CLI names.
+    """
+    return [(s.name, s.description) for s in _SCENARIOS.values()]
+
+
+@dataclass(frozen=True)
+class SimObject:
+    """One rigid object in a :class:`PileWorld`.
+
+    Attributes:
+        object_id: ground-truth id (>= 2 for pile objects, 1 for the white tile).
+        body_id: pybullet body unique id in the world's client.
+        material: material name (see :func:`~clutterscope.sim.get_material`).
+        is_anomaly: the material is foreign matter.
+        shape: ``"box"`` or ``"ellipsoid"``.
+        size: box half extents or ellipsoid semi-axes, m.
+        reflectance: (273,) this object's own reflectance (material plus object variability).
+        texture_phase: (4,) phases of the object's surface texture pattern, rad.
+        texture_frequency: (4, 3) spatial frequencies of the texture in the object frame,
+            rad/m.
+    """
+
+    object_id: int
+    body_id: int
+    material: str
+    is_anomaly: bool
+    shape: ShapeKind
+    size: tuple[float, float, float]
+    reflectance: FloatArray = field(repr=False)
+    texture_phase: FloatArray = field(repr=False)
+    texture_frequency: FloatArray = field(repr=False)
+
+
+def _fruit_spheres(semi_axes: tuple[float, float, float]) -> tuple[float, float, float]:
+    """Radius of the body sphere, offset and radius of the two end spheres, m."""
+    a, b, c = semi_axes
+    radius = 0.5 * (b + c)
+    tip = 0.7 * radius
+    return radius, max(a - tip, 0.0), tip
+
+
+def _texture(rng: np.random.Generator, scale: float) -> tuple[FloatArray, FloatArray]:
+    # Four plane waves with wavelengths of 4-25 mm: enough structure for feature matchers,
+    # fixed to the object so it moves with it between scans.
+    direction = rng.standard_normal((4, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    wavelength = rng.uniform(0.004, 0.025, 4) * scale
+    return rng.uniform(0.0, 2.0 * np.pi, 4), direction * (2.0 * np.pi / wavelength)[:, None]
+
+
+class PileWorld:
+    """A seeded, settled pile of objects for one scenario in its own physics server.
+
+    The same ``(scenario, seed)`` gives identical poses. Anomalies are dropped first and close
+    to the pile centre, so the pure objects dropped after them bury them partly.
+
+    Args:
+        scenario: one of the names of :func:`list_scenarios`.
+        seed: random seed for sizes, drop poses and spectral variability.
+
+    Raises:
+        KeyError: unknown scenario.
+    """
+
+    def __init__(self, scenario: str, seed: int = 0) -> None:
+        if scenario not in _SCENARIOS:
+            raise KeyError(f"unknown scenario {scenario!r}; choose from {sorted(_SCENARIOS)}")
+        self.scenario = scenario
+        self.seed = seed
+        self._spec = _SCENARIOS[scenario]
+        self._rng = np.random.default_rng(seed)
+        with c_output_silenced():
+            self._client: BulletClient | None = BulletClient(connection_mode=pybullet.DIRECT)
+        c = self._client
+        c.setGravity(0.0, 0.0, -9.81)
+        c.setTimeStep(_TIME_STEP)
+        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
+        self.sim_time = 0.0
+        self._build_static()
+        self.objects: list[SimObject] = []
+        self._build_pile()
+        self.settle()
+
+    # -- construction ---------------------------------------------------------------------
+
+    @property
+    def client(self) -> BulletClient:
+        """The world's pybullet client (raises once closed)."""
+        if self._client is None:
+            raise RuntimeError("PileWorld is closed; create a new one")
+        return self._client
+
+    def _build_static(self) -> None:
+        c = self.client
+        plane = c.createCollisionShape(pybullet.GEOM_PLANE)
+        self.table_body = c.createMultiBody(0, plane, -1, [0, 0, 0])
+        half = MAT_SIZE / 2.0
+        mat = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[half, half, MAT_THICKNESS / 2])
+        self.mat_body = c.createMultiBody(0, mat, -1, [*MAT_CENTRE, MAT_THICKNESS / 2])
+        tile = c.createCollisionShape(
+            pybullet.GEOM_BOX,
+            halfExtents=[WHITE_TILE_SIZE[0] / 2, WHITE_TILE_SIZE[1] / 2, WHITE_TILE_THICKNESS / 2],
+        )
+        tile_body = c.createMultiBody(
+            0, tile, -1, [*WHITE_TILE_CENTRE, MAT_THICKNESS + WHITE_TILE_THICKNESS / 2]
+        )
+        for body in (self.table_body, self.mat_body, tile_body):
+            c.changeDynamics(
+                body, -1, lateralFriction=0.9, rollingFriction=0.002, spinningFriction=0.002
+            )
+        ref = get_material("white_reference")
+        phase, freq = _texture(self._rng, 1.0)
+        self.white_tile = SimObject(
+            WHITE_TILE_ID,
+            tile_body,
+            ref.name,
+            False,
+            "box",
+            (WHITE_TILE_SIZE[0] / 2, WHITE_TILE_SIZE[1] / 2, WHITE_TILE_THICKNESS / 2),
+            ref.reflectance.copy(),
+            phase,
+            freq,
+        )
+
+    def _spawn(self, group: _Group, position: FloatArray, object_id: int) -> SimObject:
+        c = self.client
+        rng = self._rng
+        s = tuple(float(a) * (1.0 + group.size_jitter * rng.uniform(-1.0, 1.0)) for a in group.size)
+        size = (s[0], s[1], s[2])
+        if group.shape == "box":
+            shape = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(size))
+            volume = 8.0 * size[0] * size[1] * size[2]
+        else:
+            # Fruit is a compound of three spheres along the long axis (a lemon's body and its
+            # two tapered ends): Bullet ray-casts spheres analytically, ~10x faster than a
+            # convex hull, which keeps full-resolution renders fast.
+            radius, offset, tip = _fruit_spheres(size)
+            shape = c.createCollisionShapeArray(
+                [pybullet.GEOM_SPHERE] * 3,
+                radii=[radius, tip, tip],
+                collisionFramePositions=[[0.0, 0.0, 0.0], [offset, 0.0, 0.0], [-offset, 0.0, 0.0]],
+            )
+            volume = 4.0 / 3.0 * np.pi * size[0] * size[1] * size[2]
+        q = rng.standard_normal(4)
+        q /= np.linalg.norm(q)
+        if group.shape == "box" and min(size) < 0.004:
+            # Leaves and film fragments fall flat-ish: only a mild random tilt.
+            yaw = rng.uniform(0.0, 2.0 * np.pi)
+            q = np.asarray(c.getQuaternionFromEuler([rng.normal(0, 0.3), rng.normal(0, 0.3), yaw]))
+        body = c.createMultiBody(
+            group.mass_density * volume, shape, -1, position.tolist(), q.tolist()
+        )
+        rolling = 0.01 if group.shape == "ellipsoid" else 0.002
+        c.changeDynamics(
+            body,
+            -1,
+            lateralFriction=0.7,
+            rollingFriction=rolling,
+            spinningFriction=0.005,
+            restitution=0.05,
+            linearDamping=0.1,
+            angularDamping=0.3,
+        )
+        material: Material = get_material(group.material)
+        phase, freq = _texture(rng, 1.0)
+        return SimObject(
+            object_id,
+            body,
+            material.name,
+            material.kind == "anomaly",
+            group.shape,
+            size,
+            material.object_reflectance(rng),
+            phase,
+            freq,
+        )
+
+    def _build_pile(self) -> None:
+        rng = self._rng
+        spec = self._spec
+        # Drop order: anomalies first (lower, near the centre), then the pure objects in a
+        # shuffled order, each a little higher than the last so nothing spawns interpenetrating.
+        anomalies: list[tuple[_Group, bool]] = []
+        for g in spec.anomalies:
+            anomalies += [(g, True)] * g.count
+        pure: list[tuple[_Group, bool]] = []
+        for g in spec.pure:
+            pure += [(g, False)] * g.count
+        queue = [pure[i] for i in rng.permutation(len(pure))]
+        # Half the anomalies go to the very bottom, the rest into the lower third of the
+        # pure objects: most are partly buried, few are fully hidden or fully exposed.
+        n_bottom = (len(anomalies) + 1) // 2
+        for k in rng.permutation(len(anomalies) - n_bottom):
+            queue.insert(int(rng.integers(0, max(len(pure) // 3, 1))), anomalies[n_bottom + int(k)])
+        queue = anomalies[:n_bottom] + queue
+        z = MAT_THICKNESS + 0.03
+        for k, (group, is_anomaly) in enumerate(queue):
+            radius = spec.pile_radius * (0.7 if is_anomaly else 1.0) * np.sqrt(rng.uniform())
+            angle = rng.uniform(0.0, 2.0 * np.pi)
+            xy = np.asarray(PILE_CENTRE) + radius * np.array([np.cos(angle), np.sin(angle)])
+            extent = max(group.size) * (1.0 + group.size_jitter)
+            z += extent
+            self.objects.append(
+                self._spawn(group, np.array([xy[0], xy[1], z]), FIRST_OBJECT_ID + k)
+            )
+            z += extent + 0.004
+
+    # -- simulation -----------------------------------------------------------------------
+
+    def step(self, n: int = 1) -> None:
+        """Advance the physics by ``n`` steps of 1/240 s."""
+        c = self.client
+        for _ in range(n):
+            c.stepSimulation()
+        self.sim_time += n * _TIME_STEP
+
+    def settle(self, max_time: float = _SETTLE_MAX_TIME) -> float:
+        """Step until every object is at rest (or ``max_time`` of simulated time passed).
+
+        Args:
+            max_time: cap on simulated time, s.
+
+        Returns:
+            Simulated time spent, s.
+        """
+        c = self.client
+        spent = 0.0
+        while spent < max_time:
+            self.step(24)
+            spent += 24 * _TIME_STEP
+            speeds = [np.linalg.norm(c.getBaseVelocity(o.body_id)[0]) for o in self.objects]
+            if spent > 0.3 and max(speeds, default=0.0) < _SETTLE_SPEED:
+                break
+        # Objects that rolled off the mat stay in the world: the table catches them.
+        return spent
+
+    def poses(self) -> dict[int, tuple[FloatArray, FloatArray]]:
+        """Current pose of every object and the white tile.
+
+        Returns:
+            ``{object_id: (position (3,) m, quaternion (4,) xyzw)}``.
+        """
+        c = self.client
+        out: dict[int, tuple[FloatArray, FloatArray]] = {}
+        for o in [self.white_tile, *self.objects]:
+            p, q = c.getBasePositionAndOrientation(o.body_id)
+            out[o.object_id] = (np.asarray(p, dtype=np.float64), np.asarray(q, dtype=np.float64))
+        return out
+
+    def object_by_id(self) -> dict[int, SimObject]:
+        """``{object_id: SimObject}`` for the white tile and every pile object."""
+        return {o.object_id: o for o in [self.white_tile, *self.objects]}
+
+    def _body_to_object_id(self) -> dict[int, int]:
+        m = {
+            self.table_body: TABLE_ID,
+            self.mat_body: TABLE_ID,
+            self.white_tile.body_id: WHITE_TILE_ID,
+        }
+        m.update({o.body_id: o.object_id for o in self.objects})
+        return m
+
+    def ray_cast(
+        self, origins: npt.ArrayLike, directions: npt.ArrayLike, max_range: float = 3.0
+    ) -> tuple[FloatArray, IntArray, FloatArray]:
+        """Cast rays into the world with ``rayTestBatch``.
+
+        Args:
+            origins: (N, 3) ray origins, m.
+            directions: (N, 3) ray directions (need not be unit length).
+            max_range: ray length, m.
+
+        Returns:
+            ``(points, object_ids, normals)``: (N, 3) hit points (NaN on a miss), (N,) object
+            ids (:data:`TABLE_ID` for table and mat, :data:`WHITE_TILE_ID`, pile ids >= 2,
+            :data:`MISS_ID` on a miss) and (N, 3) unit surface normals (NaN on a miss).
+        """
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        to = o + max_range * d
+        n = len(o)
+        bodies = np.empty(n, dtype=np.int64)
+        fraction = np.empty(n, dtype=np.float64)
+        normals = np.empty((n, 3), dtype=np.float64)
+        c = self.client
+        for start in range(0, n, _RAY_CHUNK):
+            stop = min(start + _RAY_CHUNK, n)
+            # pybullet is built with numpy support: contiguous arrays skip a slow tolist().
+            res = c.rayTestBatch(
+                np.ascontiguousarray(o[start:stop]),
+                np.ascontiguousarray(to[start:stop]),
+                numThreads=0,
+            )
+            bodies[start:stop] = [r[0] for r in res]
+            fraction[start:stop] = [r[2] for r in res]
+            normals[start:stop] = [r[4] for r in res]
+        hit = bodies >= 0
+        # Recompute points from the hit fraction: cheaper than converting pybullet's tuples.
+        points = o + (fraction * max_range)[:, None] * d
+        points[~hit] = np.nan
+        normals[~hit] = np.nan
+        lut = self._body_to_object_id()
+        ids = np.full(n, MISS_ID, dtype=np.int64)
+        if hit.any():
+            keys = np.fromiter(lut.keys(), dtype=np.int64)
+            vals = np.fromiter(lut.values(), dtype=np.int64)
+            table = np.full(int(max(keys.max(), bodies.max())) + 1, MISS_ID, dtype=np.int64)
+            table[keys] = vals
+            ids[hit] = table[bodies[hit]]
+        return points, ids, normals
+
+    def push(
+        self,
+        start_xyz: npt.ArrayLike,
+        end_xyz: npt.ArrayLike,
+        *,
+        height: float,
+        speed: float = 0.05,
+        approach: float = 0.10,
+    ) -> None:
+        """Push the pile with the closed gripper along a straight line, then let it settle.
+
+        The closed gripper is a 2 cm x 2 cm x 6 cm box held by a stiff fixed constraint whose
+        pivot is driven along the path, so it moves kinematically while contacts still get
+        proper velocities. It approaches from ``approach`` above the start, descends, pushes
+        at constant ``speed``, lifts out and is removed.
+
+        Args:
+            start_xyz: start of the push, (x, y) or (x, y, z) m; z is ignored.
+            end_xyz: end of the push, (x, y) or (x, y, z) m; z is ignored.
+            height: height of the gripper tip above the mat during the push, m.
+            speed: push speed, m/s.
+            approach: approach height above the push height, m.
+        """
+        c = self.client
+        start = np.asarray(start_xyz, dtype=np.float64)[:2]
+        end = np.asarray(end_xyz, dtype=np.float64)[:2]
+        half = np.array([0.01, 0.01, 0.03])
+        z_push = MAT_THICKNESS + height + half[2]
+        shape = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half.tolist())
+        p0 = np.array([start[0], start[1], z_push + approach])
+        body = c.createMultiBody(2.0, shape, -1, p0.tolist())
+        c.changeDynamics(body, -1, lateralFriction=0.5)
+        cid = c.createConstraint(
+            body, -1, -1, -1, pybullet.JOINT_FIXED, [0, 0, 0], [0, 0, 0], p0.tolist()
+        )
+
+        def travel(a: FloatArray, b: FloatArray, v: float) -> None:
+            steps = max(int(np.ceil(np.linalg.norm(b - a) / (v * _TIME_STEP))), 1)
+            for s in range(1, steps + 1):
+                p = a + (b - a) * (s / steps)
+                c.changeConstraint(cid, p.tolist(), maxForce=2000.0)
+                self.step()
+
+        p1 = np.array([start[0], start[1], z_push])
+        p2 = np.array([end[0], end[1], z_push])
+        p3 = p2 + np.array([0.0, 0.0, approach])
+        travel(p0, p1, speed)
+        travel(p1, p2, speed)
+        travel(p2, p3, speed)
+        c.removeConstraint(cid)
+        c.removeBody(body)
+        self.settle()
+        _log.debug("pushed %s -> %s at %.3f m in %s", start, end, height, self.scenario)
+
+    # -- ground truth -----------------------------------------------------------------------
+
+    def id_image(
+        self,
+        intrinsics: CameraIntrinsics = DEFAULT_TOF_INTRINSICS,
+        world_T_camera: FloatArray | None = None,
+    ) -> IntArray:
+        """Ground-truth object-id image of a pinhole camera (default: the ToF camera at home).
+
+        Args:
+            intrinsics: camera intrinsics.
+            world_T_camera: (4, 4) camera pose; the home ToF pose when None.
+
+        Returns:
+            (H, W) object ids.
+        """
+        pose = look_down_pose(DEFAULT_TOF_POSITION) if world_T_camera is None else world_T_camera
+        rays = intrinsics.pixel_rays().reshape(-1, 3) @ pose[:3, :3].T
+        origins = np.broadcast_to(pose[:3, 3], rays.shape)
+        _pts, ids, _n = self.ray_cast(origins, rays)
+        return ids.reshape(intrinsics.height, intrinsics.width)
+
+    def anomaly_ids(self) -> set[int]:
+        """Object ids of the anomalous objects."""
+        return {o.object_id for o in self.objects if o.is_anomaly}
+
+    def visible_anomaly_pixels(self, id_image: IntArray | None = None) -> int:
+        """Number of pixels showing an anomaly (the exposure measure of paper.md Table 1).
+
+        Args:
+            id_image: a ground-truth id image; the home ToF id image when None.
+
+        Returns:
+            Pixel count.
+        """
+        ids = self.id_image() if id_image is None else id_image
+        return int(np.isin(ids, list(self.anomaly_ids())).sum())
+
+    def visible_anomaly_fraction(self, id_image: IntArray | None = None) -> float:
+        """Fraction of visible pile-object pixels that show an anomaly.
+
+        Args:
+            id_image: a ground-truth id image; the home ToF id image when None.
+
+        Returns:
+            Anomaly pixels / all pile-object pixels (0 when no object is visible).
+        """
+        ids = self.id_image() if id_image is None else id_image
+        objects = int((ids >= FIRST_OBJECT_ID).sum())
+        return self.visible_anomaly_pixels(ids) / objects if objects else 0.0
+
+    # -- lifetime ---------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Disconnect the physics server (idempotent)."""
+        if self._client is not None:
+            self._client.disconnect()
+            self._client = None
+
+    def __enter__(self) -> PileWorld:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

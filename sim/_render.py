@@ -1,0 +1,520 @@
+"""Rendering from the physics state: the ToF RGB-D frame and pushbroom hyperspectral lines.
+
+Both cameras are rendered by casting one ray per pixel into the :class:`PileWorld`
+(``rayTestBatch``), then shading each hit in numpy: the object's own reflectance, a texture
+fixed to the object, Lambertian shading towards the overhead lamp and an inverse-square
+falloff from it. Shadows and inter-reflections are not modelled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from ._camera import (
+    DEFAULT_LINE_INTRINSICS,
+    DEFAULT_TOF_INTRINSICS,
+    DEFAULT_TOF_POSITION,
+    CameraIntrinsics,
+    LineCameraIntrinsics,
+    look_down_pose,
+)
+from ._materials import get_material
+from ._physics import (
+    MAT_CENTRE,
+    MAT_SIZE,
+    MISS_ID,
+    TABLE_ID,
+    WHITE_TILE_CENTRE,
+    IntArray,
+    PileWorld,
+)
+from ._spectra import (
+    CAMERA_WAVELENGTHS,
+    FloatArray,
+    camera_throughput,
+    lamp_spectrum,
+    linear_rgb_from_reflectance,
+)
+
+#: Position of the (effective) overhead QTH lamp, m.
+LAMP_POSITION = (0.40, -0.06, 1.30)
+#: Largest raw value of the 12-bit pushbroom camera.
+MAX_COUNT = 4095
+
+_BACKGROUND_CLASSES = ("table", "black_mat", "white_reference")
+
+
+def material_classes(world: PileWorld) -> list[str]:
+    """Material-class labels of a world; a class id is an index into this list.
+
+    Args:
+        world: the world.
+
+    Returns:
+        ``["table", "black_mat", "white_reference", <scenario materials in drop order>]``.
+    """
+    names = list(_BACKGROUND_CLASSES)
+    for o in world.objects:
+        if o.material not in names:
+            names.append(o.material)
+    return names
+
+
+@dataclass
+class _Surface:
+    """Per-hit shading inputs for a batch of rays."""
+
+    ids: IntArray
+    points: FloatArray
+    classes: npt.NDArray[np.uint8]
+    texture: FloatArray  # multiplicative brightness texture, 1 on average
+    shading: FloatArray  # cosine x inverse-square falloff, 1 at the table under the lamp
+
+
+class _SceneShader:
+    """Looks up object reflectances, texture and illumination for ray hits of one world state."""
+
+    def __init__(self, world: PileWorld) -> None:
+        self.world = world
+        by_id = world.object_by_id()
+        n = max(by_id) + 1
+        self.classes = material_classes(world)
+        self.reflectance = np.zeros((n, len(CAMERA_WAVELENGTHS)))
+        self.class_of_id = np.zeros(n, dtype=np.uint8)
+        self.texture_amp = np.zeros(n)
+        self.rot = np.tile(np.eye(3), (n, 1, 1))
+        self.pos = np.zeros((n, 3))
+        self.phase = np.zeros((n, 4))
+        self.freq = np.zeros((n, 4, 3))
+        poses = world.poses()
+        for oid, o in by_id.items():
+            self.reflectance[oid] = o.reflectance
+            self.class_of_id[oid] = self.classes.index(o.material)
+            self.texture_amp[oid] = get_material(o.material).texture
+            p, q = poses[oid]
+            rot = world.client.getMatrixFromQuaternion(q.tolist())
+            self.rot[oid] = np.asarray(rot).reshape(3, 3)
+            self.pos[oid] = p
+            self.phase[oid] = o.texture_phase
+            self.freq[oid] = o.texture_frequency
+        # The table and mat (id 0) get a world-fixed texture: rubber mats have a fine grain.
+        trng = np.random.default_rng(12345)
+        d = trng.standard_normal((4, 3))
+        d[:, 2] = 0.0
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        self.freq[TABLE_ID] = d * (2.0 * np.pi / trng.uniform(0.003, 0.02, 4))[:, None]
+        self.phase[TABLE_ID] = trng.uniform(0, 2 * np.pi, 4)
+        self.mat_reflectance = get_material("black_mat").reflectance
+        self.table_reflectance = get_material("table").reflectance
+        self.mat_texture = get_material("black_mat").texture
+        self.lamp = np.asarray(LAMP_POSITION, dtype=np.float64)
+        self.lamp_ref_dist = self.lamp[2]
+
+    def surface(self, points: FloatArray, ids: IntArray, normals: FloatArray) -> _Surface:
+        hit = ids != MISS_ID
+        safe = np.where(hit, ids, TABLE_ID)
+        pts = np.where(hit[:, None], points, 0.0)
+        on_mat = (np.abs(pts[:, 0] - MAT_CENTRE[0]) <= MAT_SIZE / 2) & (
+            np.abs(pts[:, 1] - MAT_CENTRE[1]) <= MAT_SIZE / 2
+        )
+        classes = self.class_of_id[safe].copy()
+        table = safe == TABLE_ID
+        classes[table] = np.where(on_mat[table], 1, 0).astype(np.uint8)
+        # Texture in each object's own frame so it moves with the object between scans.
+        local = np.einsum("nji,nj->ni", self.rot[safe], pts - self.pos[safe])
+        waves = np.sin(np.einsum("nkj,nj->nk", self.freq[safe], local) + self.phase[safe])
+        amp = np.where(table, np.where(on_mat, self.mat_texture, 0.03), self.texture_amp[safe])
+        texture = 1.0 + amp * waves.mean(axis=1) * 2.0
+        to_lamp = self.lamp - pts
+        dist = np.linalg.norm(to_lamp, axis=1)
+        nrm = np.where(hit[:, None], normals, 0.0)
+        cos = np.clip((nrm * to_lamp).sum(axis=1) / dist, 0.0, 1.0)
+        shading = cos * (self.lamp_ref_dist / dist) ** 2
+        shading[~hit] = 0.0
+        return _Surface(ids, points, classes, texture, shading)
+
+    def reflectance_of(self, s: _Surface) -> FloatArray:
+        """(N, B) reflectance of each hit (object spectrum or table/mat)."""
+        safe = np.where(s.ids == MISS_ID, TABLE_ID, s.ids)
+        r = self.reflectance[safe]
+        r[s.classes == 1] = self.mat_reflectance
+        r[s.classes == 0] = self.table_reflectance
+        return r
+
+    def anomaly_mask(self, ids: IntArray) -> npt.NDArray[np.bool_]:
+        return np.isin(ids, list(self.world.anomaly_ids()))
+
+
+@dataclass
+class ToFFrame:
+    """One RGB-D frame of the ToF camera with its ground truth.
+
+    Attributes:
+        rgb: (H, W, 3) uint8 sRGB.
+        depth: (H, W) float32 depth along the optical axis, m (0 where invalid).
+        object_ids: (H, W) int32 ground-truth object id per pixel.
+        material_class: (H, W) uint8 index into ``classes``.
+        anomaly_mask: (H, W) bool, pixels that show an anomaly.
+        classes: material-class labels.
+        intrinsics: pinhole intrinsics.
+        world_T_camera: (4, 4) camera pose in the world (robot base) frame.
+    """
+
+    rgb: npt.NDArray[np.uint8]
+    depth: npt.NDArray[np.float32]
+    object_ids: npt.NDArray[np.int32]
+    material_class: npt.NDArray[np.uint8]
+    anomaly_mask: npt.NDArray[np.bool_]
+    classes: list[str]
+    intrinsics: CameraIntrinsics
+    world_T_camera: FloatArray  # noqa: N815 (frame-named transform, STYLE.md)
+
+
+def render_tof(
+    world: PileWorld,
+    intrinsics: CameraIntrinsics = DEFAULT_TOF_INTRINSICS,
+    world_T_camera: FloatArray | None = None,
+    *,
+    warm_fraction: float = 1.0,
+    depth_noise: float = 0.001,
+    exposure: float = 0.85,
+    rng: np.random.Generator | None = None,
+) -> ToFFrame:
+    """Render the ToF camera's registered RGB and depth images.
+
+    Args:
+        world: the world.
+        intrinsics: camera intrinsics.
+        world_T_camera: (4, 4) pose; the home pose 0.7 m above the table when None.
+        warm_fraction: lamp warm-up state (the RGB camera white-balances on the lamp).
+        depth_noise: standard deviation of the depth noise, m.
+        exposure: linear signal of a white Lambertian surface under the lamp at the table.
+        rng: noise generator; seeded from the world seed when None.
+
+    Returns:
+        The frame with ground truth.
+    """
+    pose = look_down_pose(DEFAULT_TOF_POSITION) if world_T_camera is None else world_T_camera
+    rng = np.random.default_rng(world.seed + 1) if rng is None else rng
+    rays = intrinsics.pixel_rays().reshape(-1, 3) @ pose[:3, :3].T
+    origins = np.broadcast_to(pose[:3, 3], rays.shape)
+    points, ids, normals = world.ray_cast(origins, rays)
+    shader = _SceneShader(world)
+    s = shader.surface(points, ids, normals)
+    lamp = lamp_spectrum(warm_fraction)
+    safe = np.where(ids == MISS_ID, TABLE_ID, ids)
+    obj_rgb = linear_rgb_from_reflectance(shader.reflectance, lamp)
+    lin = obj_rgb[safe]
+    lin[s.classes == 1] = linear_rgb_from_reflectance(shader.mat_reflectance, lamp)
+    lin[s.classes == 0] = linear_rgb_from_reflectance(shader.table_reflectance, lamp)
+    lin = np.clip(lin * (exposure * s.texture * s.shading)[:, None], 0.0, 1.0)
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1.0 / 2.4) - 0.055)
+    h, w = intrinsics.height, intrinsics.width
+    rgb = np.round(srgb * 255.0).astype(np.uint8).reshape(h, w, 3)
+    cam_pts = (points - pose[:3, 3]) @ pose[:3, :3]
+    noisy = cam_pts[:, 2] + depth_noise * rng.standard_normal(len(cam_pts))
+    depth = np.where(np.isfinite(noisy), noisy, 0.0).astype(np.float32).reshape(h, w)
+    return ToFFrame(
+        rgb=rgb,
+        depth=depth,
+        object_ids=ids.astype(np.int32).reshape(h, w),
+        material_class=s.classes.reshape(h, w),
+        anomaly_mask=shader.anomaly_mask(ids).reshape(h, w),
+        classes=shader.classes,
+        intrinsics=intrinsics,
+        world_T_camera=pose,
+    )
+
+
+@dataclass(frozen=True)
+class PassPlan:
+    """One pushbroom pass: the arm at a scan pose, the rail sweeping at constant speed.
+
+    The line camera looks straight down from ``height`` at cross-track position ``x``; the
+    rail starts at ``y_start`` and moves towards -y at ``speed``, one line every
+    ``line_period``.
+
+    Attributes:
+        x: cross-track camera position, m.
+        y_start: rail (camera) y at the first exposure, m.
+        n_lines: number of lines.
+        height: camera height above the world origin plane, m.
+        speed: rail speed, m/s.
+        line_period: time between lines, s.
+    """
+
+    x: float
+    y_start: float
+    n_lines: int
+    height: float = 0.70
+    speed: float = 0.01
+    line_period: float = 0.060
+
+    def rail_positions(self) -> FloatArray:
+        """Camera y at each exposure, m."""
+        t = np.arange(self.n_lines) * self.line_period
+        return np.asarray(self.y_start - self.speed * t, dtype=np.float64)
+
+    def line_poses(self) -> FloatArray:
+        """(n_lines, 4, 4) ``world_T_camera`` of each line."""
+        y = self.rail_positions()
+        poses = np.tile(look_down_pose((self.x, 0.0, self.height)), (self.n_lines, 1, 1))
+        poses[:, 1, 3] = y
+        return poses
+
+
+def default_passes(seed: int = 0, *, y_start: float = 0.14, y_end: float = -0.14) -> list[PassPlan]:
+    """The default scan: three passes offset 10 cm across-track, overlapping.
+
+    Pass lengths vary by up to +/-10 lines (paper.md section 4.3), drawn from ``seed``.
+
+    Args:
+        seed: random seed for the length variation.
+        y_start: rail position of the first line, m.
+        y_end: nominal rail position of the last line, m.
+
+    Returns:
+        Three pass plans (x = 0.30, 0.40, 0.50 m).
+    """
+    rng = np.random.default_rng(seed + 7)
+    nominal = round((y_start - y_end) / (0.01 * 0.060))
+    return [
+        PassPlan(x=x, y_start=y_start, n_lines=nominal + int(rng.integers(-10, 11)))
+        for x in (0.30, 0.40, 0.50)
+    ]
+
+
+@dataclass(frozen=True)
+class PassTruth:
+    """Ground truth of a block of pushbroom lines.
+
+    Attributes:
+        object_ids: (L, W) int32 object id per pixel.
+        material_class: (L, W) uint8 material class per pixel.
+        anomaly_mask: (L, W) bool.
+        tof_uv: (L, W, 2) float32 ToF pixel (u, v) the pixel's surface point projects to
+            (NaN on a miss).
+    """
+
+    object_ids: npt.NDArray[np.int32]
+    material_class: npt.NDArray[np.uint8]
+    anomaly_mask: npt.NDArray[np.bool_]
+    tof_uv: npt.NDArray[np.float32]
+
+
+class PushbroomSensor:
+    """Radiometric model of the 640 x 273 pushbroom camera (raw 12-bit counts).
+
+    Counts = dark + signal, where dark is a fixed per-pixel-band pattern (offset plus dark
+    current over the integration time), the signal is reflectance x lamp x shading x
+    throughput scaled so that the white tile under the warm lamp peaks at ``white_level``;
+    shot noise is Poisson in electrons (drawn with its Gaussian limit, exact to well under
+    1 % above ~20 e-, which every lit pixel exceeds), read noise is Gaussian, and values
+    saturate at 4095.
+
+    Args:
+        intrinsics: line-camera geometry.
+        electrons_per_count: conversion gain, e-/count.
+        read_noise: read noise, counts (rms).
+        dark_level: mean dark offset, counts.
+        dark_pattern: rms of the fixed dark pattern across pixels and bands, counts.
+        white_level: counts of the brightest band over the white tile, warm lamp.
+        serial: seed of the fixed pattern (one per camera, not per scene).
+    """
+
+    def __init__(
+        self,
+        intrinsics: LineCameraIntrinsics = DEFAULT_LINE_INTRINSICS,
+        *,
+        electrons_per_count: float = 4.0,
+        read_noise: float = 2.5,
+        dark_level: float = 64.0,
+        dark_pattern: float = 6.0,
+        white_level: float = 3600.0,
+        serial: int = 4242,
+    ) -> None:
+        self.intrinsics = intrinsics
+        self.electrons_per_count = electrons_per_count
+        self.read_noise = read_noise
+        rng = np.random.default_rng(serial)
+        shape = (intrinsics.width, intrinsics.bands)
+        self.dark = (dark_level + dark_pattern * rng.standard_normal(shape)).astype(np.float32)
+        # Optics vignetting across the line (cos^4 law) and a slight per-column gain pattern.
+        rays = intrinsics.pixel_rays()
+        self.column_gain = rays[:, 2] ** 4 * (1.0 + 0.01 * rng.standard_normal(shape[0]))
+        self.throughput = camera_throughput()
+        peak = float((0.99 * lamp_spectrum(1.0) * self.throughput).max())
+        self.scale = white_level / peak
+
+    def expose(
+        self,
+        reflectance: FloatArray,
+        brightness: FloatArray,
+        warm_fraction: float,
+        rng: np.random.Generator,
+    ) -> npt.NDArray[np.uint16]:
+        """Raw counts of lines of pixels.
+
+        Args:
+            reflectance: (L, W, B) reflectance per pixel.
+            brightness: (L, W) texture x shading per pixel (0 for no light).
+            warm_fraction: lamp warm-up state; a negative value means lamp off.
+            rng: noise generator.
+
+        Returns:
+            (L, W, B) uint16 counts in 0..4095.
+        """
+        if warm_fraction < 0:
+            signal = np.zeros(reflectance.shape, dtype=np.float32)
+        else:
+            spec = (lamp_spectrum(warm_fraction) * self.throughput * self.scale).astype(np.float32)
+            gain = (brightness * self.column_gain[None, :]).astype(np.float32)
+            signal = reflectance.astype(np.float32)
+            signal *= spec
+            signal *= gain[..., None]
+        # In-place float32 arithmetic: this is the hot loop of a scan.
+        noise = signal * np.float32(1.0 / self.electrons_per_count)
+        noise += np.float32(self.read_noise**2)
+        np.sqrt(noise, out=noise)
+        noise *= rng.standard_normal(signal.shape, dtype=np.float32)
+        signal += noise
+        signal += self.dark
+        np.rint(signal, out=signal)
+        np.clip(signal, 0, MAX_COUNT, out=signal)
+        return signal.astype(np.uint16)
+
+    def dark_lines(self, n: int, rng: np.random.Generator) -> npt.NDArray[np.uint16]:
+        """``n`` dark lines (lamp off / shutter closed), (n, W, B) uint16."""
+        w, b = self.intrinsics.width, self.intrinsics.bands
+        return self.expose(np.zeros((n, w, b)), np.zeros((n, w)), -1.0, rng)
+
+
+def _cast_lines(
+    world: PileWorld, intrinsics: LineCameraIntrinsics, poses: FloatArray
+) -> tuple[FloatArray, IntArray, FloatArray]:
+    rays_cam = intrinsics.pixel_rays()
+    # All lines share the orientation; only the origin moves with the rail.
+    dirs = np.broadcast_to(rays_cam @ poses[0, :3, :3].T, (len(poses), intrinsics.width, 3))
+    origins = np.broadcast_to(poses[:, None, :3, 3], dirs.shape)
+    return world.ray_cast(origins.reshape(-1, 3), dirs.reshape(-1, 3))
+
+
+def render_pass(
+    world: PileWorld,
+    plan: PassPlan,
+    sensor: PushbroomSensor | None = None,
+    *,
+    warm_fraction: float = 1.0,
+    rng: np.random.Generator | None = None,
+    tof_intrinsics: CameraIntrinsics = DEFAULT_TOF_INTRINSICS,
+    world_T_tof: FloatArray | None = None,
+    block_lines: int = 24,
+) -> Iterator[tuple[npt.NDArray[np.uint16], PassTruth]]:
+    """Render one pushbroom pass block by block (memory scales with a block, not the pass).
+
+    Args:
+        world: the world (its state is frozen during the pass).
+        plan: the pass.
+        sensor: the camera model; a default :class:`PushbroomSensor` when None.
+        warm_fraction: lamp warm-up state.
+        rng: noise generator; seeded from the world seed when None.
+        tof_intrinsics: ToF intrinsics for the ground-truth pass -> ToF mapping.
+        world_T_tof: ToF pose for that mapping; the home pose when None.
+        block_lines: lines rendered per ray-cast batch.
+
+    Yields:
+        ``(counts (l, 640, 273) uint16, PassTruth of those l lines)`` in line order.
+    """
+    sensor = PushbroomSensor() if sensor is None else sensor
+    rng = np.random.default_rng(world.seed + 2) if rng is None else rng
+    tof_pose = look_down_pose(DEFAULT_TOF_POSITION) if world_T_tof is None else world_T_tof
+    shader = _SceneShader(world)
+    poses = plan.line_poses()
+    w = sensor.intrinsics.width
+    for start in range(0, plan.n_lines, block_lines):
+        block = poses[start : start + block_lines]
+        n = len(block)
+        points, ids, normals = _cast_lines(world, sensor.intrinsics, block)
+        s = shader.surface(points, ids, normals)
+        refl = shader.reflectance_of(s).reshape(n, w, -1)
+        counts = sensor.expose(refl, (s.texture * s.shading).reshape(n, w), warm_fraction, rng)
+        cam = (points - tof_pose[:3, 3]) @ tof_pose[:3, :3]
+        uv = tof_intrinsics.project(cam).astype(np.float32).reshape(n, w, 2)
+        truth = PassTruth(
+            object_ids=ids.astype(np.int32).reshape(n, w),
+            material_class=s.classes.reshape(n, w),
+            anomaly_mask=shader.anomaly_mask(ids).reshape(n, w),
+            tof_uv=uv,
+        )
+        yield counts, truth
+
+
+def render_line(
+    world: PileWorld,
+    world_T_camera: FloatArray,
+    sensor: PushbroomSensor | None = None,
+    *,
+    warm_fraction: float = 1.0,
+    rng: np.random.Generator | None = None,
+) -> npt.NDArray[np.uint16]:
+    """One pushbroom exposure at a camera pose.
+
+    Args:
+        world: the world.
+        world_T_camera: (4, 4) line-camera pose.
+        sensor: the camera model; a default :class:`PushbroomSensor` when None.
+        warm_fraction: lamp warm-up state.
+        rng: noise generator.
+
+    Returns:
+        (640, 273) uint16 raw counts.
+    """
+    sensor = PushbroomSensor() if sensor is None else sensor
+    rng = np.random.default_rng() if rng is None else rng
+    shader = _SceneShader(world)
+    points, ids, normals = _cast_lines(world, sensor.intrinsics, world_T_camera[None])
+    s = shader.surface(points, ids, normals)
+    refl = shader.reflectance_of(s)[None]
+    line: npt.NDArray[np.uint16] = sensor.expose(
+        refl, (s.texture * s.shading)[None], warm_fraction, rng
+    )[0]
+    return line
+
+
+def white_reference_lines(
+    world: PileWorld,
+    n: int = 100,
+    sensor: PushbroomSensor | None = None,
+    *,
+    x: float = 0.40,
+    height: float = 0.70,
+    warm_fraction: float = 1.0,
+    rng: np.random.Generator | None = None,
+) -> npt.NDArray[np.uint16]:
+    """``n`` lines with the rail stopped over the Spectralon tile (it spans the swath).
+
+    Args:
+        world: the world.
+        n: number of lines.
+        sensor: the camera model.
+        x: cross-track camera position, m.
+        height: camera height, m.
+        warm_fraction: lamp warm-up state.
+        rng: noise generator.
+
+    Returns:
+        (n, 640, 273) uint16.
+    """
+    sensor = PushbroomSensor() if sensor is None else sensor
+    rng = np.random.default_rng(world.seed + 3) if rng is None else rng
+    pose = look_down_pose((x, WHITE_TILE_CENTRE[1], height))
+    shader = _SceneShader(world)
+    points, ids, normals = _cast_lines(world, sensor.intrinsics, pose[None])
+    s = shader.surface(points, ids, normals)
+    refl = np.broadcast_to(shader.reflectance_of(s), (n, len(points), len(CAMERA_WAVELENGTHS)))
+    bright = np.broadcast_to(s.texture * s.shading, (n, len(points)))
+    return sensor.expose(np.asarray(refl), np.asarray(bright), warm_fraction, rng)

@@ -1,0 +1,185 @@
+"""Writing a simulated scan to disk in the formats the real cell produces."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import spectral.io.envi as envi
+
+from ._camera import DEFAULT_LINE_INTRINSICS, DEFAULT_TOF_INTRINSICS
+from ._physics import PileWorld
+from ._render import (
+    PassPlan,
+    PushbroomSensor,
+    default_passes,
+    render_pass,
+    render_tof,
+    white_reference_lines,
+)
+from ._spectra import CAMERA_WAVELENGTHS
+
+
+@dataclass
+class ScanResult:
+    """What :func:`write_scan` wrote.
+
+    Attributes:
+        out_dir: the scan folder.
+        passes: ENVI header paths of the raw passes.
+        dark: ENVI header path of the dark reference.
+        white: ENVI header path of the white reference.
+        seconds: wall-clock time per stage, s.
+    """
+
+    out_dir: Path
+    passes: list[Path]
+    dark: Path
+    white: Path
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _envi(path: Path, lines: int, description: str) -> tuple[Path, np.memmap[Any, Any]]:
+    meta = {
+        "lines": lines,
+        "samples": DEFAULT_LINE_INTRINSICS.width,
+        "bands": len(CAMERA_WAVELENGTHS),
+        "interleave": "bil",
+        "data type": 12,  # uint16
+        "byte order": 0,
+        "wavelength units": "Nanometers",
+        "wavelength": [f"{w:.2f}" for w in CAMERA_WAVELENGTHS],
+        "description": description,
+    }
+    img = envi.create_image(str(path), meta, ext=".bil", force=True)
+    # BIL keeps each camera line contiguous on disk: (lines, bands, samples).
+    return path, img.open_memmap(interleave="source", writable=True)
+
+
+def write_scan(
+    world: PileWorld | str,
+    out_dir: str | Path,
+    *,
+    seed: int = 0,
+    passes: list[PassPlan] | None = None,
+    warm_fraction: float = 1.0,
+    reference_lines: int = 100,
+) -> ScanResult:
+    """Render and write one full scan: passes, references, ToF frame, poses and ground truth.
+
+    Files: ``pass_<k>.hdr/.bil`` (raw uint16 BIL), ``dark.hdr/.bil``, ``white.hdr/.bil``;
+    ``tof_rgb.png``, ``tof_depth.npy`` (float32 m); ``cameras.json`` (intrinsics, the ToF pose,
+    every pass's rail positions and line poses); ground truth under ``truth/``:
+    ``tof_object_ids.npy``, ``tof_material_class.npy``, ``tof_anomaly_mask.png``, and per
+    pass ``pass_<k>_object_ids.npy``, ``pass_<k>_material_class.npy``,
+    ``pass_<k>_anomaly_mask.npy``, ``pass_<k>_tof_uv.npy`` (line, column -> ToF (u, v)),
+    indexed by ``truth/index.json``. Lines are written as they are rendered.
+
+    Args:
+        world: a world, or a scenario name to build one with ``seed``.
+        out_dir: output folder (created).
+        seed: world seed when ``world`` is a name; also seeds noise and pass lengths.
+        passes: pass plans; :func:`default_passes` when None.
+        warm_fraction: lamp warm-up state.
+        reference_lines: lines in the dark and white references.
+
+    Returns:
+        Paths and timings.
+    """
+    own = isinstance(world, str)
+    w = PileWorld(world, seed) if isinstance(world, str) else world
+    out = Path(out_dir)
+    (out / "truth").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed + 100)
+    plans = default_passes(seed) if passes is None else passes
+    sensor = PushbroomSensor()
+    seconds: dict[str, float] = {}
+    try:
+        t0 = time.perf_counter()
+        tof = render_tof(w, warm_fraction=warm_fraction, rng=rng)
+        cv2.imwrite(str(out / "tof_rgb.png"), tof.rgb[..., ::-1])
+        np.save(out / "tof_depth.npy", tof.depth)
+        np.save(out / "truth" / "tof_object_ids.npy", tof.object_ids)
+        np.save(out / "truth" / "tof_material_class.npy", tof.material_class)
+        cv2.imwrite(
+            str(out / "truth" / "tof_anomaly_mask.png"), tof.anomaly_mask.astype(np.uint8) * 255
+        )
+        seconds["tof"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        dark_path, dark = _envi(out / "dark.hdr", reference_lines, "dark reference, lamp off")
+        dark[:] = sensor.dark_lines(reference_lines, rng).transpose(0, 2, 1)
+        dark.flush()
+        del dark
+        white_path, white = _envi(
+            out / "white.hdr", reference_lines, "white reference over the Spectralon tile"
+        )
+        white[:] = white_reference_lines(
+            w, reference_lines, sensor, warm_fraction=warm_fraction, rng=rng
+        ).transpose(0, 2, 1)
+        white.flush()
+        del white
+        seconds["references"] = time.perf_counter() - t0
+
+        index: dict[str, object] = {"classes": tof.classes, "passes": []}
+        pass_paths: list[Path] = []
+        pass_meta = []
+        for k, plan in enumerate(plans):
+            t0 = time.perf_counter()
+            path, mm = _envi(out / f"pass_{k}.hdr", plan.n_lines, f"raw pass {k}")
+            truths = []
+            line = 0
+            for counts, truth in render_pass(
+                w,
+                plan,
+                sensor,
+                warm_fraction=warm_fraction,
+                rng=rng,
+                world_T_tof=tof.world_T_camera,
+            ):
+                mm[line : line + len(counts)] = counts.transpose(0, 2, 1)
+                line += len(counts)
+                truths.append(truth)
+            mm.flush()
+            del mm
+            stem = out / "truth" / f"pass_{k}"
+            files = {}
+            for name in ("object_ids", "material_class", "anomaly_mask", "tof_uv"):
+                np.save(f"{stem}_{name}.npy", np.concatenate([getattr(t, name) for t in truths]))
+                files[name] = f"pass_{k}_{name}.npy"
+            index["passes"].append({"pass": k, "raw": path.name, **files})  # type: ignore[attr-defined]
+            pass_paths.append(path)
+            pass_meta.append(
+                {
+                    **asdict(plan),
+                    "rail_positions": plan.rail_positions().tolist(),
+                    "world_T_camera": plan.line_poses().tolist(),
+                }
+            )
+            seconds[f"pass_{k}"] = time.perf_counter() - t0
+
+        (out / "truth" / "index.json").write_text(json.dumps(index, indent=1))
+        cameras = {
+            "tof": {
+                "intrinsics": asdict(DEFAULT_TOF_INTRINSICS),
+                "world_T_camera": tof.world_T_camera.tolist(),
+            },
+            "pushbroom": {
+                "intrinsics": asdict(sensor.intrinsics),
+                "wavelength_nm": CAMERA_WAVELENGTHS.tolist(),
+                "passes": pass_meta,
+            },
+            "scenario": w.scenario,
+            "seed": w.seed,
+            "warm_fraction": warm_fraction,
+        }
+        (out / "cameras.json").write_text(json.dumps(cameras))
+    finally:
+        if own:
+            w.close()
+    return ScanResult(out, pass_paths, dark_path, white_path, seconds)
