@@ -11,3 +11,11 @@ def clutterscope_detectors() -> list[type]:
     from clutterscope.detectors import RXDetector
 
     return [RXDetector]
+
+
+@hookimpl
+def clutterscope_drivers() -> list[type]:
+    """The mock drivers of the simulated cell."""
+    from clutterscope.drivers.mock import MOCK_DRIVERS
+
+    return list(MOCK_DRIVERS)

@@ -65,11 +65,14 @@ def test_anomalies_are_a_visible_minority_and_partly_occluded(
     with PileWorld(scenario, 0) as bare:
         for o in bare.objects:
             if not o.is_anomaly:
-                bare.client.resetBasePositionAndOrientation(o.body_id, [5.0, 5.0, -5.0],
-                                                            [0, 0, 0, 1])
+                bare.client.resetBasePositionAndOrientation(
+                    o.body_id, [5.0, 5.0, -5.0], [0, 0, 0, 1]
+                )
         unoccluded = bare.visible_anomaly_pixels()
-    print(f"{scenario}: visible anomaly fraction {fraction:.3f}, "
-          f"{visible} of {unoccluded} anomaly pixels visible")
+    print(
+        f"{scenario}: visible anomaly fraction {fraction:.3f}, "
+        f"{visible} of {unoccluded} anomaly pixels visible"
+    )
     assert 0.0 < fraction <= 1.0 / 3.0
     assert visible < 0.9 * unoccluded
 
@@ -82,8 +85,10 @@ def test_fake_lemon_matches_colour_but_not_nir() -> None:
     de = float(delta_e(lemon.reflectance, fake))
     angle_fake = float(spectral_angle(lemon.reflectance, fake, band=(700.0, 1000.0)))
     angle_real = float(spectral_angle(lemon_a, lemon_b, band=(700.0, 1000.0)))
-    print(f"fake vs real lemon: dE2000 {de:.2f}, NIR angle {angle_fake:.3f} rad; "
-          f"two real lemons: NIR angle {angle_real:.3f} rad")
+    print(
+        f"fake vs real lemon: dE2000 {de:.2f}, NIR angle {angle_fake:.3f} rad; "
+        f"two real lemons: NIR angle {angle_real:.3f} rad"
+    )
     assert de < 3.0
     assert angle_fake > 3.0 * angle_real
 
@@ -98,8 +103,9 @@ def test_push_through_lemons_bags_changes_visible_anomaly_pixels() -> None:
 
 
 def test_pushbroom_line_is_640_by_273_uint16_in_12_bits(worlds: dict[str, PileWorld]) -> None:
-    line = render_line(worlds["blocks"], look_down_pose((0.40, 0.0, 0.70)),
-                       rng=np.random.default_rng(0))
+    line = render_line(
+        worlds["blocks"], look_down_pose((0.40, 0.0, 0.70)), rng=np.random.default_rng(0)
+    )
     assert line.shape == (640, 273)
     assert line.dtype == np.uint16
     assert line.max() <= 4095

@@ -1,0 +1,113 @@
+"""What every mock device shares: the single-use lifecycle, the clock and the fault knobs."""
+
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from enum import Enum
+from types import TracebackType
+from typing import Self
+
+from ._clock import Clock, SimClock
+from ._errors import DriverError
+from ._faults import FaultConfig, FaultInjector
+from ._protocol import DeviceKind
+
+__all__ = ["MockDevice"]
+
+logger = logging.getLogger(__name__)
+
+# Bound, in wall seconds, of the safe-state action on exit: a hung stop must not hang the exit.
+_SAFE_STOP_TIMEOUT = 2.0
+
+
+class _Lifetime(Enum):
+    NEW = "new"
+    OPEN = "open"
+    CLOSED = "closed"
+
+
+class MockDevice:
+    """Base of the mock drivers: lifecycle, clock and fault injection.
+
+    Args:
+        clock: The clock the device reads time from and waits on; one clock shared by all the
+            mocks of a cell keeps their timestamps consistent. Defaults to a real-time clock.
+        faults: The fault knobs.
+        device: The name carried by errors and logs; defaults to "mock-<kind>".
+    """
+
+    kind: DeviceKind
+    name: str = "mock"
+
+    def __init__(
+        self, *, clock: Clock | None, faults: FaultConfig, device: str | None = None
+    ) -> None:
+        self.clock: Clock = clock if clock is not None else SimClock(1.0)
+        self.device = device if device is not None else f"mock-{self.kind}"
+        self._faults = FaultInjector(faults, self.clock, self.device)
+        self._lifetime = _Lifetime.NEW
+        self._log = logging.LoggerAdapter(logger, {"device": self.device})
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(device={self.device!r}, {self._lifetime.value})"
+
+    async def __aenter__(self) -> Self:
+        """Connect (nothing to reach for a mock, but the lifecycle is the real one)."""
+        if self._lifetime is _Lifetime.OPEN:
+            raise RuntimeError(f"{self.device} is already connected; enter it only once")
+        if self._lifetime is _Lifetime.CLOSED:
+            raise RuntimeError(
+                f"{self.device} is closed and cannot reconnect; create a new {type(self).__name__}"
+            )
+        await self._connect()
+        self._lifetime = _Lifetime.OPEN
+        self._log.debug("%s connected", self.device)
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Bring the device to its safe state, then disconnect; never hides the block's error."""
+        if self._lifetime is not _Lifetime.OPEN:
+            return
+        try:
+            async with asyncio.timeout(_SAFE_STOP_TIMEOUT):
+                await self._safe_state(success=exc_type is None)
+        except (DriverError, TimeoutError):
+            # Exit must disconnect whatever the device does; the failure is recorded, not raised,
+            # so that it cannot replace the error that ended the block.
+            self._log.exception("%s: safe-state action on exit failed", self.device)
+        finally:
+            self._lifetime = _Lifetime.CLOSED
+            self._log.debug("%s disconnected", self.device)
+
+    async def _connect(self) -> None:
+        """Subclass hook run on enter."""
+
+    async def _safe_state(self, *, success: bool) -> None:
+        """Subclass hook run on exit: stop motion, end acquisitions."""
+
+    def _require_open(self, what: str) -> None:
+        if self._lifetime is _Lifetime.NEW:
+            raise RuntimeError(
+                f"{self.device}.{what}: not connected; use the device inside `async with`"
+            )
+        if self._lifetime is _Lifetime.CLOSED:
+            raise RuntimeError(
+                f"{self.device}.{what}: the device is closed; create a new "
+                f"{type(self).__name__} and enter it"
+            )
+
+    async def _begin(self, operation: str, timeout: float) -> int:
+        """Check the lifecycle and the timeout, then count the call for fault injection."""
+        self._require_open(operation)
+        if not (timeout > 0 and math.isfinite(timeout)):
+            raise ValueError(f"timeout must be a finite number of seconds > 0, got {timeout!r}")
+        return await self._faults.on_call(operation, timeout=timeout)

@@ -1,0 +1,196 @@
+"""`MockPushbroom`: a line-scan hyperspectral camera that exposes while its rail moves."""
+
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncGenerator, Callable
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from ._clock import Clock
+from ._errors import DriverCommandError, DriverTimeoutError
+from ._faults import FaultConfig
+from ._mock_base import MockDevice
+from ._protocol import (
+    DEFAULT_TIMEOUT,
+    LINE_BANDS,
+    LINE_PIXELS,
+    DeviceKind,
+    PushbroomLine,
+    RailReadback,
+)
+from ._synthetic import FlatLineRenderer
+
+__all__ = ["LineRenderer", "MockPushbroom", "MockPushbroomConfig"]
+
+logger = logging.getLogger(__name__)
+
+LineRenderer = Callable[[float, float], npt.NDArray[np.uint16]]
+"""`(rail_position m, timestamp s) -> (640, 273) uint16` counts of the line seen there."""
+
+
+class MockPushbroomConfig(BaseModel):
+    """Configuration of a `MockPushbroom`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    exposure: float = Field(0.06, gt=0)
+    """Line period in seconds (60 ms: 0.6 mm per line at 1 cm/s)."""
+    wavelength_min: float = Field(400.0, gt=0)
+    """Centre of the first band in nm."""
+    wavelength_max: float = Field(1000.0, gt=0)
+    """Centre of the last band in nm."""
+    dark_level: float = Field(100.0, ge=0)
+    """Mean dark counts (shutter closed)."""
+    dark_noise: float = Field(5.0, ge=0)
+    """Standard deviation of the dark counts."""
+    seed: int = 0
+    """Seed of the dark-frame noise."""
+    faults: FaultConfig = FaultConfig()
+    """Fault knobs; operations are `lines` (one call per line) and `dark_reference`."""
+
+    @model_validator(mode="after")
+    def _band_order(self) -> MockPushbroomConfig:
+        if not self.wavelength_min < self.wavelength_max:
+            raise ValueError("wavelength_min must be below wavelength_max")
+        return self
+
+
+class MockPushbroom(MockDevice):
+    """A pushbroom camera that streams one line per exposure while the rail moves.
+
+    Each line's counts come from the injected `line_renderer` at the mid-exposure rail
+    position and time, so the simulation plugs in without this module importing it.
+
+    Args:
+        config: Exposure, bands, dark model and fault knobs; defaults to
+            `MockPushbroomConfig()`.
+        rail: The rail the camera rides on (its `position` and `moving`).
+        clock: Shared simulated clock (share it with the rail); defaults to real time.
+        line_renderer: Renders the counts of one line; defaults to a flat grey target.
+        device: Name for errors and logs.
+    """
+
+    kind: DeviceKind = "pushbroom"
+
+    def __init__(
+        self,
+        config: MockPushbroomConfig | None = None,
+        *,
+        rail: RailReadback,
+        clock: Clock | None = None,
+        line_renderer: LineRenderer | None = None,
+        device: str | None = None,
+    ) -> None:
+        self.config = config if config is not None else MockPushbroomConfig()
+        super().__init__(clock=clock, faults=self.config.faults, device=device)
+        self._rail = rail
+        self._render: LineRenderer = (
+            line_renderer if line_renderer is not None else FlatLineRenderer()
+        )
+        self._wavelengths = np.linspace(
+            self.config.wavelength_min, self.config.wavelength_max, LINE_BANDS
+        )
+        self._rng = np.random.default_rng(self.config.seed)
+        self._seq = 0
+        self._stops = 0  # bumped by stop(); a stream that sees it change ends
+
+    @property
+    def wavelengths(self) -> npt.NDArray[np.float64]:
+        """Band centre wavelengths, (273,) in nm."""
+        return self._wavelengths.copy()
+
+    async def lines(
+        self, *, timeout: float = DEFAULT_TIMEOUT
+    ) -> AsyncGenerator[PushbroomLine, None]:
+        """Stream lines while the rail moves.
+
+        Args:
+            timeout: Seconds to wait for the rail to start moving, and for each line.
+
+        Yields:
+            One `PushbroomLine` per exposure, with strictly increasing `seq`.
+
+        Raises:
+            DriverTimeoutError: If the rail does not start moving within `timeout`.
+        """
+        self._require_open("lines")
+        stops = self._stops
+        deadline = self.clock.now() + timeout
+        while not self._rail.moving:
+            if self._stops != stops:
+                return
+            remaining = deadline - self.clock.now()
+            if remaining <= 0:
+                raise DriverTimeoutError(
+                    f"the rail did not start moving within {timeout} s",
+                    device=self.device,
+                    code="timeout",
+                )
+            await self.clock.sleep(min(remaining, self.config.exposure))
+        self._log.debug("%s streaming from %.6f m", self.device, self._rail.position)
+        # Exposures end on a fixed cadence, as a camera's line trigger does: a late wake-up
+        # (loop jitter, rendering time) shortens the next exposure instead of drifting.
+        line_end = self.clock.now()
+        while self._rail.moving and self._stops == stops:
+            call = await self._begin("lines", timeout)
+            t0, p0 = self.clock.now(), self._rail.position
+            line_end = max(line_end + self.config.exposure, t0)
+            await self.clock.sleep(max(0.0, line_end - t0))
+            t1, p1 = self.clock.now(), self._rail.position
+            if self._stops != stops:
+                return
+            timestamp, position = 0.5 * (t0 + t1), 0.5 * (p0 + p1)
+            counts = self._faults.corrupt(call, self._render(position, timestamp))
+            self._seq += 1
+            yield PushbroomLine(
+                seq=self._seq, timestamp=timestamp, rail_position=position, counts=counts
+            )
+
+    async def dark_reference(
+        self, n_lines: int = 100, *, timeout: float = DEFAULT_TIMEOUT
+    ) -> npt.NDArray[np.uint16]:
+        """Record `n_lines` dark lines with the shutter closed.
+
+        Args:
+            n_lines: Lines to record, >= 1.
+            timeout: Seconds the recording may take.
+
+        Returns:
+            (n_lines, 640, 273) uint16 counts.
+
+        Raises:
+            DriverCommandError: If `n_lines` < 1 ("invalid_argument").
+            DriverTimeoutError: If `n_lines` exposures do not fit in `timeout`.
+        """
+        call = await self._begin("dark_reference", timeout)
+        if n_lines < 1:
+            raise DriverCommandError(
+                f"n_lines must be >= 1, got {n_lines}", device=self.device, code="invalid_argument"
+            )
+        duration = n_lines * self.config.exposure
+        if duration > timeout:
+            await self.clock.sleep(timeout)
+            raise DriverTimeoutError(
+                f"{n_lines} dark lines take {duration:.3f} s, more than the {timeout} s timeout",
+                device=self.device,
+                code="timeout",
+            )
+        await self.clock.sleep(duration)
+        values = self._rng.normal(
+            self.config.dark_level, self.config.dark_noise, (n_lines, LINE_PIXELS, LINE_BANDS)
+        )
+        dark = np.clip(np.rint(values), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+        return self._faults.corrupt(call, dark)
+
+    async def stop(self, *, success: bool = True) -> None:
+        """End any stream in progress after its current line; no-op when not streaming."""
+        self._require_open("stop")
+        self._stops += 1
+
+    async def _safe_state(self, *, success: bool) -> None:
+        await self.stop(success=success)

@@ -1,0 +1,78 @@
+"""`MockTof`: a time-of-flight RGB-D camera whose frames come from an injected renderer."""
+
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ._clock import Clock
+from ._faults import FaultConfig
+from ._mock_base import MockDevice
+from ._protocol import DEFAULT_TIMEOUT, DeviceKind, TofFrame
+from ._synthetic import FlatTofRenderer
+
+__all__ = ["FrameRenderer", "MockTof", "MockTofConfig"]
+
+logger = logging.getLogger(__name__)
+
+FrameRenderer = Callable[[], TofFrame]
+"""`() -> TofFrame` of the scene as it is now; the driver stamps the capture time."""
+
+
+class MockTofConfig(BaseModel):
+    """Configuration of a `MockTof`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    exposure: float = Field(1 / 30, gt=0)
+    """Capture time in seconds."""
+    faults: FaultConfig = FaultConfig()
+    """Fault knobs; the operation is `capture` (depth is the data a data fault corrupts)."""
+
+
+class MockTof(MockDevice):
+    """An RGB-D camera returning the injected renderer's frames, stamped with the clock.
+
+    Args:
+        config: Exposure and fault knobs; defaults to `MockTofConfig()`.
+        clock: Shared simulated clock; defaults to real time.
+        frame_renderer: Renders one frame; defaults to a flat grey table at 0.7 m.
+        device: Name for errors and logs.
+    """
+
+    kind: DeviceKind = "tof"
+
+    def __init__(
+        self,
+        config: MockTofConfig | None = None,
+        *,
+        clock: Clock | None = None,
+        frame_renderer: FrameRenderer | None = None,
+        device: str | None = None,
+    ) -> None:
+        self.config = config if config is not None else MockTofConfig()
+        super().__init__(clock=clock, faults=self.config.faults, device=device)
+        self._render: FrameRenderer = (
+            frame_renderer if frame_renderer is not None else FlatTofRenderer()
+        )
+
+    async def capture(self, *, timeout: float = DEFAULT_TIMEOUT) -> TofFrame:
+        """Capture one frame, stamped at mid-exposure.
+
+        Raises:
+            DriverTimeoutError: If the capture does not complete within `timeout`.
+        """
+        call = await self._begin("capture", timeout)
+        start = self.clock.now()
+        await self.clock.sleep(self.config.exposure)
+        frame = self._render()
+        return dataclasses.replace(
+            frame,
+            depth=self._faults.corrupt(call, frame.depth),
+            timestamp=0.5 * (start + self.clock.now()),
+        )
