@@ -170,13 +170,15 @@ def _lemon_peel() -> FloatArray:
 def _fake_lemon() -> FloatArray:
     """Parametric fake lemon: yellow pigment in a plastic (PVC/foam) body.
 
-    The visible curve is the lemon's below 640 nm, so the colour matches within a small
-    delta E; a pigmented plastic has no chlorophyll and no living-cell scattering, so there
-    is no 675 nm dip and no red-edge step: the reflectance sags slowly through the NIR
-    (filler absorption) and shows the C-H third-overtone absorption of the polymer near
-    930 nm instead of the 970 nm water band.
+    The visible curve follows the lemon's below 640 nm, a few percent darker and with its
+    yellow edge a few nm later (a pigment is not a carotenoid), so the colour matches within a
+    small delta E (about 1.9, hard to see) without being the same curve. A pigmented plastic
+    has no chlorophyll and no living-cell scattering, so there is no 675 nm dip and no
+    red-edge step: the reflectance sags slowly through the NIR (filler absorption) and shows
+    the C-H third-overtone absorption of the polymer near 930 nm instead of the 970 nm water
+    band.
     """
-    lemon = _lemon_peel()
+    lemon = 0.96 * np.interp(_LAM - 4.0, _LAM, _lemon_peel())
     base = 0.05 + 0.53 * _sigmoid((_LAM - 515.0) / 12.0)
     nir = base - 0.16 * _sigmoid((_LAM - 800.0) / 60.0) - 0.05 * _gauss(930.0, 18.0)
     blend = _sigmoid((_LAM - 640.0) / 8.0)

@@ -10,6 +10,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import spectral.io.envi as envi
 
 from ._camera import DEFAULT_LINE_INTRINSICS, DEFAULT_TOF_INTRINSICS
@@ -22,7 +23,7 @@ from ._render import (
     render_tof,
     white_reference_lines,
 )
-from ._spectra import CAMERA_WAVELENGTHS
+from ._spectra import CAMERA_WAVELENGTHS, RGB_BAND_INDICES
 
 
 @dataclass
@@ -42,6 +43,21 @@ class ScanResult:
     dark: Path
     white: Path
     seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _false_colour(
+    counts: npt.NDArray[np.uint16],
+    dark: npt.NDArray[np.float64],
+    white: npt.NDArray[np.float64],
+) -> npt.NDArray[np.uint8]:
+    """A quick-look sRGB image of a pass from its bands nearest 707, 537 and 477 nm.
+
+    Counts are turned into reflectance with the references (paper Eq. 1, per column and band)
+    and gamma-encoded; this is a preview for people, not the calibration registration uses.
+    """
+    reflectance = (counts - dark) / np.maximum(white - dark, 1.0)
+    encoded = np.clip(reflectance, 0.0, 1.0) ** (1.0 / 2.2)
+    return np.round(encoded * 255.0).astype(np.uint8)
 
 
 def _envi(path: Path, lines: int, description: str) -> tuple[Path, np.memmap[Any, Any]]:
@@ -95,6 +111,7 @@ def write_scan(
     w = PileWorld(world, seed) if isinstance(world, str) else world
     out = Path(out_dir)
     (out / "truth").mkdir(parents=True, exist_ok=True)
+    (out / "preview").mkdir(exist_ok=True)
     rng = np.random.default_rng(seed + 100)
     plans = default_passes(seed) if passes is None else passes
     sensor = PushbroomSensor()
@@ -113,15 +130,21 @@ def write_scan(
 
         t0 = time.perf_counter()
         dark_path, dark = _envi(out / "dark.hdr", reference_lines, "dark reference, lamp off")
-        dark[:] = sensor.dark_lines(reference_lines, rng).transpose(0, 2, 1)
+        dark_lines = sensor.dark_lines(reference_lines, rng)
+        dark[:] = dark_lines.transpose(0, 2, 1)
+        dark_rgb = dark_lines[:, :, list(RGB_BAND_INDICES)].mean(axis=0)
+        del dark_lines
         dark.flush()
         del dark
         white_path, white = _envi(
             out / "white.hdr", reference_lines, "white reference over the Spectralon tile"
         )
-        white[:] = white_reference_lines(
+        white_lines = white_reference_lines(
             w, reference_lines, sensor, warm_fraction=warm_fraction, rng=rng
-        ).transpose(0, 2, 1)
+        )
+        white[:] = white_lines.transpose(0, 2, 1)
+        white_rgb = white_lines[:, :, list(RGB_BAND_INDICES)].mean(axis=0)
+        del white_lines
         white.flush()
         del white
         seconds["references"] = time.perf_counter() - t0
@@ -133,6 +156,7 @@ def write_scan(
             t0 = time.perf_counter()
             path, mm = _envi(out / f"pass_{k}.hdr", plan.n_lines, f"raw pass {k}")
             truths = []
+            false_colour = []
             line = 0
             for counts, truth in render_pass(
                 w,
@@ -143,10 +167,13 @@ def write_scan(
                 world_T_tof=tof.world_T_camera,
             ):
                 mm[line : line + len(counts)] = counts.transpose(0, 2, 1)
+                false_colour.append(counts[:, :, list(RGB_BAND_INDICES)])
                 line += len(counts)
                 truths.append(truth)
             mm.flush()
             del mm
+            preview = _false_colour(np.concatenate(false_colour), dark_rgb, white_rgb)
+            cv2.imwrite(str(out / "preview" / f"pass_{k}.png"), preview[..., ::-1])
             stem = out / "truth" / f"pass_{k}"
             files = {}
             for name in ("object_ids", "material_class", "anomaly_mask", "tof_uv"):
