@@ -314,6 +314,8 @@ def _cmd_sim_scan(args: argparse.Namespace) -> int:
         "passes": [str(args.out / p.name) for p in result.passes],
         "dark": str(args.out / result.dark.name),
         "white": str(args.out / result.white.name),
+        "visible_anomaly_pixels": result.visible_anomaly_pixels,
+        "visible_anomaly_fraction": round(result.visible_anomaly_fraction, 4),
         "seconds": round(seconds, 3),
         "stage_seconds": {k: round(v, 3) for k, v in result.seconds.items()},
     }
@@ -321,6 +323,8 @@ def _cmd_sim_scan(args: argparse.Namespace) -> int:
         _print_json(summary)
     else:
         print(f"{args.scenario} (seed {args.seed}): {len(result.passes)} passes in {seconds:.1f} s")
+        share = f"{result.visible_anomaly_fraction:.1%} of the visible object area"
+        print(f"  visible anomaly: {result.visible_anomaly_pixels} ToF pixels, {share}")
         print(f"  scan folder: {args.out}")
     return EXIT_OK
 

@@ -35,6 +35,8 @@ class ScanResult:
         passes: ENVI header paths of the raw passes.
         dark: ENVI header path of the dark reference.
         white: ENVI header path of the white reference.
+        visible_anomaly_pixels: ToF pixels that show an anomaly (paper Table 1's measure).
+        visible_anomaly_fraction: Their share of the ToF pixels that show any object.
         seconds: wall-clock time per stage, s.
     """
 
@@ -42,6 +44,8 @@ class ScanResult:
     passes: list[Path]
     dark: Path
     white: Path
+    visible_anomaly_pixels: int = 0
+    visible_anomaly_fraction: float = 0.0
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -126,6 +130,9 @@ def write_scan(
         cv2.imwrite(
             str(out / "truth" / "tof_anomaly_mask.png"), tof.anomaly_mask.astype(np.uint8) * 255
         )
+        tof_ids = tof.object_ids.astype(np.int64)
+        visible_pixels = w.visible_anomaly_pixels(tof_ids)
+        visible_fraction = w.visible_anomaly_fraction(tof_ids)
         seconds["tof"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -204,9 +211,19 @@ def write_scan(
             "scenario": w.scenario,
             "seed": w.seed,
             "warm_fraction": warm_fraction,
+            "visible_anomaly_pixels": visible_pixels,
+            "visible_anomaly_fraction": visible_fraction,
         }
         (out / "cameras.json").write_text(json.dumps(cameras))
     finally:
         if own:
             w.close()
-    return ScanResult(out, pass_paths, dark_path, white_path, seconds)
+    return ScanResult(
+        out,
+        pass_paths,
+        dark_path,
+        white_path,
+        visible_anomaly_pixels=visible_pixels,
+        visible_anomaly_fraction=visible_fraction,
+        seconds=seconds,
+    )
