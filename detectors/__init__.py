@@ -15,8 +15,10 @@ from ._io import (
     load_truth,
     save_scene,
 )
+from ._kmeans_ae import KMeansAutoencoderDetector
 from ._metrics import DetectionMetrics, detection_metrics
-from ._rx import RXDetector
+from ._regions import Priorities, Target, colour_image, normalise_scores, prioritise, superpixels
+from ._rx import RXDetector, pixel_statistics
 from ._scene import CameraIntrinsics, Scene, SceneError
 
 __all__ = [
@@ -25,16 +27,24 @@ __all__ = [
     "CameraIntrinsics",
     "DetectionMetrics",
     "Detector",
+    "KMeansAutoencoderDetector",
     "LoadedScene",
     "NotFittedError",
+    "Priorities",
     "RXDetector",
     "Scene",
     "SceneError",
     "SceneLoadError",
+    "Target",
+    "colour_image",
     "detection_metrics",
     "detector_parameters",
     "find_scenes",
     "load_scene",
     "load_truth",
+    "normalise_scores",
+    "pixel_statistics",
+    "prioritise",
     "save_scene",
+    "superpixels",
 ]

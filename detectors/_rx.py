@@ -43,7 +43,7 @@ from scipy.linalg import blas
 from ._base import BaseDetector
 from ._scene import Scene, SceneError
 
-__all__ = ["RXDetector"]
+__all__ = ["RXDetector", "pixel_statistics"]
 
 Precision = Literal["auto", "float32", "float64"]
 _Result = TypeVar("_Result")
@@ -86,6 +86,11 @@ class RXDetector(BaseDetector):
 
     def fit(self, scene: Scene) -> Self:
         """Estimate the mean and covariance of the scene's valid pixels."""
+        self._fit_moments(scene)
+        self._factorise()
+        return self
+
+    def _fit_moments(self, scene: Scene) -> None:
         self._check_params()
         pixels, valid = _flat(scene)
         count = int(valid.sum())
@@ -104,8 +109,6 @@ class RXDetector(BaseDetector):
             if self.precision == "auto" and self._condition() > _FLOAT32_GRAM_MAX_CONDITION:
                 self._estimate(pixels, valid, self.mean_, np.float64)
         self.n_pixels_ = count
-        self._factorise()
-        return self
 
     def _check_params(self) -> None:
         if self.chunk_pixels < 1:
@@ -269,6 +272,19 @@ def _row_norms(
 
     list(pool.map(piece, range(workers)))
     return out
+
+
+def pixel_statistics(
+    scene: Scene, *, chunk_pixels: int = 16384, workers: int | None = None
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Mean and covariance (normalised by N) of a scene's valid pixels, streamed in chunks.
+
+    The same exact, chunked estimate RX fits (float64 where the condition number needs it),
+    for other detectors that need second-order statistics of a large cube.
+    """
+    estimator = RXDetector(chunk_pixels=chunk_pixels, workers=workers)
+    estimator._fit_moments(scene)
+    return estimator.mean_, estimator.covariance_
 
 
 def _centred(

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,7 @@ from ._mock_base import MockDevice
 from ._protocol import DEFAULT_TIMEOUT, DeviceKind
 from ._ur3e import POSITION_LIMITS, SPEED_LIMITS, IkStatus, Ur3eKinematics
 
-__all__ = ["HOME_JOINTS", "MockArm", "MockArmConfig"]
+__all__ = ["HOME_JOINTS", "MockArm", "MockArmConfig", "MotionObserver"]
 
 logger = logging.getLogger(__name__)
 
@@ -39,6 +40,16 @@ FloatArray = npt.NDArray[np.float64]
 
 HOME_JOINTS = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
 """A folded pose with the flange pointing down, clear of singularities."""
+
+MotionObserver = Callable[[npt.NDArray[np.float64], npt.NDArray[np.float64]], None]
+"""`(times (N,) s, joints (N, 6) rad) -> None`: a piece of the path the arm has executed.
+
+Called synchronously as a move runs (at every check of the running move, and when it ends,
+stops or is replaced), with N >= 2 samples in time order: the start and end of the piece and
+every trajectory waypoint in between (1 mm apart on a straight-line move). Consecutive pieces
+share their end and start sample, and pieces without motion are not reported. An observer
+that raises is logged and ignored: it never affects the arm.
+"""
 
 # Simulated seconds between checks of a running move (stop, protective stop, timeout).
 _POLL = 0.02
@@ -106,6 +117,8 @@ class MockArm(MockDevice):
             `MockArmConfig()`.
         clock: Shared simulated clock; defaults to real time.
         device: Name for errors and logs.
+        motion_observer: Told about the executed joint path as the arm moves (see
+            `MotionObserver`); a simulated cell uses it to move the arm in its physics.
     """
 
     kind: DeviceKind = "arm"
@@ -116,6 +129,7 @@ class MockArm(MockDevice):
         *,
         clock: Clock | None = None,
         device: str | None = None,
+        motion_observer: MotionObserver | None = None,
     ) -> None:
         self.config = config if config is not None else MockArmConfig()
         super().__init__(clock=clock, faults=self.config.faults, device=device)
@@ -125,6 +139,8 @@ class MockArm(MockDevice):
         )
         self._protective_stop = False
         self._motions = 0  # bumped whenever the running trajectory is replaced or cut short
+        self._observer = motion_observer
+        self._reported_until = self.clock.now()  # the observer has seen the path up to here
 
     @property
     def joints(self) -> FloatArray:
@@ -291,8 +307,27 @@ class MockArm(MockDevice):
 
     def _halt(self) -> None:
         now = self.clock.now()
+        self._report_until(now)
         self._trajectory = _Trajectory.still(now, self._trajectory.at(now))
         self._motions += 1
+
+    def _report_until(self, time: float) -> None:
+        """Tell the observer about the current trajectory's path since the last report."""
+        start = self._reported_until
+        self._reported_until = max(start, time)
+        if self._observer is None or time <= start:
+            return
+        trajectory = self._trajectory
+        inner = trajectory.t[(trajectory.t > start) & (trajectory.t < time)]
+        times = np.concatenate([[start], inner, [time]])
+        joints = np.stack([trajectory.at(t) for t in times])
+        if np.all(np.abs(joints - joints[0]) <= _AT_TARGET):
+            return
+        try:
+            self._observer(times, joints)
+        except Exception:
+            # The observer is a bystander (a simulation, a recorder): the arm goes on.
+            self._log.exception("%s: motion observer failed", self.device)
 
     def _refuse_if_protective_stop(self) -> None:
         if self._protective_stop:
@@ -361,6 +396,7 @@ class MockArm(MockDevice):
         self, times: FloatArray, path: FloatArray, timeout: float, what: str
     ) -> None:
         now = self.clock.now()
+        self._report_until(now)
         self._trajectory = _Trajectory(now + times, path)
         self._motions += 1
         motion = self._motions
@@ -368,6 +404,8 @@ class MockArm(MockDevice):
         try:
             while True:
                 now = self.clock.now()
+                if motion == self._motions:
+                    self._report_until(now)
                 if self._protective_stop:
                     raise InterlockTripped(
                         f"protective stop during the {what} move",

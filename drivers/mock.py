@@ -3,11 +3,18 @@
 `MOCK_DRIVERS` lists the classes for the plugin registry's `clutterscope_drivers()` hook; each
 has `kind` and `name = "mock"`. The pushbroom and ToF mocks take renderer callables, so the
 simulated workcell plugs in without this module importing it.
+
+`SimulatedCell` (with `CellGeometry` and `ScanPose`) wires the five mocks to one simulated
+workcell of `clutterscope.sim`; it is imported on first use, so that importing this module
+for `MOCK_DRIVERS` does not start the physics engine's import.
 """
 
 from __future__ import annotations
 
-from ._mock_arm import HOME_JOINTS, MockArm, MockArmConfig
+import importlib
+from typing import TYPE_CHECKING
+
+from ._mock_arm import HOME_JOINTS, MockArm, MockArmConfig, MotionObserver
 from ._mock_base import MockDevice
 from ._mock_lamp import MockLamp, MockLampConfig
 from ._mock_pushbroom import LineRenderer, MockPushbroom, MockPushbroomConfig
@@ -15,9 +22,13 @@ from ._mock_rail import MockRail, MockRailConfig
 from ._mock_tof import FrameRenderer, MockTof, MockTofConfig
 from ._synthetic import FlatLineRenderer, FlatTofRenderer
 
+if TYPE_CHECKING:
+    from ._sim_cell import CellGeometry, ScanPose, SimulatedCell
+
 __all__ = [
     "HOME_JOINTS",
     "MOCK_DRIVERS",
+    "CellGeometry",
     "FlatLineRenderer",
     "FlatTofRenderer",
     "FrameRenderer",
@@ -33,7 +44,19 @@ __all__ = [
     "MockRailConfig",
     "MockTof",
     "MockTofConfig",
+    "MotionObserver",
+    "ScanPose",
+    "SimulatedCell",
 ]
+
+_SIM_CELL_NAMES = frozenset({"CellGeometry", "ScanPose", "SimulatedCell"})
 
 MOCK_DRIVERS: tuple[type[MockDevice], ...] = (MockLamp, MockRail, MockPushbroom, MockTof, MockArm)
 """The mock driver classes, one per kind, for `clutterscope_drivers()`."""
+
+
+def __getattr__(name: str) -> object:
+    """Import the simulated cell's names on first access (see the module docstring)."""
+    if name in _SIM_CELL_NAMES:
+        return getattr(importlib.import_module("._sim_cell", __package__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["save_heatmap"]
+from clutterscope.detectors import Priorities
+
+__all__ = ["save_heatmap", "save_priorities", "save_stage_figures"]
 
 
 def save_heatmap(
@@ -24,9 +27,7 @@ def save_heatmap(
     """
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     finite = scores[np.isfinite(scores)]
     low, high = np.percentile(finite, [1.0, 99.5]) if finite.size else (0.0, 1.0)
     height, width = scores.shape
@@ -45,3 +46,90 @@ def save_heatmap(
     figure.savefig(path)
     plt.close(figure)
     return path
+
+
+def save_stage_figures(
+    stages: dict[str, npt.NDArray[Any]], rgb: npt.NDArray[np.uint8], folder: Path
+) -> dict[str, Path]:
+    """Write a detector's intermediate results (its `stages_`) as PNGs; return them by name.
+
+    Known stages get a picture that suits them: `mnf` (H, W, 3) as false colour, `superpixels`
+    as boundaries on the colour image, `kmeans_labels` and other integer maps as categories,
+    boolean masks in black and white. Other arrays are drawn with a colour scale.
+    """
+    plt = _pyplot()
+    from skimage.segmentation import mark_boundaries
+
+    written: dict[str, Path] = {}
+    for name, array in stages.items():
+        figure, axes = plt.subplots(figsize=(6.0, 5.0), dpi=110)
+        if name == "superpixels":
+            axes.imshow(mark_boundaries(rgb, array, color=(1.0, 1.0, 0.0)))  # type: ignore[no-untyped-call]
+            title = f"SLIC superpixels ({int(array.max()) + 1})"
+        elif array.ndim == 3 and array.shape[2] == 3:
+            axes.imshow(_stretch(array))
+            title = f"{name}: first three components as RGB"
+        elif array.dtype == bool:
+            axes.imshow(array, cmap="gray", vmin=0, vmax=1)
+            title = f"{name} ({array.mean():.1%} of pixels)"
+        elif np.issubdtype(array.dtype, np.integer):
+            shown = np.ma.masked_less(array, 0)
+            image = axes.imshow(shown, cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
+            figure.colorbar(image, ax=axes, fraction=0.046, pad=0.04, label="class by size")
+            title = f"{name} (0 = largest; masked: no signal)"
+        else:
+            image = axes.imshow(np.ma.masked_invalid(array), cmap="viridis")
+            figure.colorbar(image, ax=axes, fraction=0.046, pad=0.04)
+            title = name
+        axes.set_title(title, fontsize=10)
+        axes.set_axis_off()
+        figure.tight_layout()
+        path = folder / f"stage_{name}.png"
+        figure.savefig(path)
+        plt.close(figure)
+        written[name] = path
+    return written
+
+
+def save_priorities(priorities: Priorities, rgb: npt.NDArray[np.uint8], folder: Path) -> Path:
+    """The superpixel priority map over the colour image, the chosen targets outlined."""
+    plt = _pyplot()
+    figure, axes = plt.subplots(figsize=(6.5, 5.0), dpi=110)
+    axes.imshow(rgb)
+    image = priorities.priority_image()
+    shown = np.ma.masked_less_equal(image, 0.0)
+    overlay = axes.imshow(shown, cmap="inferno", alpha=0.55)
+    figure.colorbar(overlay, ax=axes, fraction=0.046, pad=0.04, label="priority (paper 8.2)")
+    for rank, target in enumerate(priorities.targets, start=1):
+        polygon = np.vstack([target.polygon, target.polygon[:1]])
+        axes.plot(polygon[:, 0], polygon[:, 1], color="cyan", linewidth=1.2)
+        axes.plot(*target.centroid, marker="+", color="cyan", markersize=10)
+        axes.annotate(str(rank), target.centroid, color="white", fontsize=9,
+                      xytext=(4, 4), textcoords="offset points")  # fmt: skip
+    axes.set_title(f"push targets: top {len(priorities.targets)} superpixels", fontsize=10)
+    axes.set_axis_off()
+    figure.tight_layout()
+    path = folder / "priorities.png"
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _stretch(array: npt.NDArray[np.floating]) -> npt.NDArray[np.float64]:
+    out = np.zeros(array.shape, dtype=np.float64)
+    for channel in range(array.shape[2]):
+        plane = array[:, :, channel].astype(np.float64)
+        finite = plane[np.isfinite(plane)]
+        if finite.size:
+            low, high = np.percentile(finite, [1.0, 99.0])
+            out[:, :, channel] = np.clip((plane - low) / max(high - low, 1e-12), 0.0, 1.0)
+    return np.nan_to_num(out)

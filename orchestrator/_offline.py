@@ -15,25 +15,31 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+import numpy.typing as npt
 
 from clutterscope.detectors import (
     LoadedScene,
+    Priorities,
+    Scene,
     SceneError,
+    colour_image,
     detection_metrics,
     detector_parameters,
     find_scenes,
     load_scene,
     load_truth,
+    prioritise,
+    superpixels,
 )
 from clutterscope.plugins import PluginError, PluginRegistry
 
 from ._errors import UserError
-from ._figures import save_heatmap
+from ._figures import save_heatmap, save_priorities, save_stage_figures
 
 _T = TypeVar("_T")
 
@@ -62,6 +68,8 @@ class DetectResult:
         scores_path: Where `scores.npy` was written, or None when nothing was written.
         heatmap_path: Where the heatmap PNG was written, or None.
         params: The parameters the detector was built with.
+        targets: The top-k push targets (paper.md 8.2), when outputs were written.
+        figures: Stage and priority figures written, by name.
     """
 
     detector: str
@@ -73,6 +81,8 @@ class DetectResult:
     scores_path: Path | None
     heatmap_path: Path | None
     params: dict[str, Any]
+    targets: list[dict[str, Any]] = field(default_factory=list)
+    figures: dict[str, Path] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON object `clutterscope detect --json` prints."""
@@ -86,6 +96,8 @@ class DetectResult:
             "scores": str(self.scores_path) if self.scores_path else None,
             "heatmap": str(self.heatmap_path) if self.heatmap_path else None,
             "params": self.params,
+            "targets": self.targets,
+            "figures": {name: str(path) for name, path in self.figures.items()},
         }
 
 
@@ -170,6 +182,7 @@ def detect(
     truth_path: Path | None = None,
     out_dir: Path | None = None,
     loaded: LoadedScene | None = None,
+    targets: int = 3,
 ) -> DetectResult:
     """Load a scene, fit and score a detector, measure it, and write scores and a heatmap.
 
@@ -181,6 +194,7 @@ def detect(
         truth_path: Ground-truth mask; overrides truth carried by the scene itself.
         out_dir: Folder for `scores.npy`, `heatmap.png` and `result.json`; None writes nothing.
         loaded: The scene, if the caller has already loaded it from `path`.
+        targets: How many push targets to choose (top-k superpixels by priority).
 
     Raises:
         UserError: For any problem with the inputs; nothing is written then.
@@ -217,24 +231,47 @@ def detect(
             raise UserError(f"{truth_path or path}: {exc}") from exc
         auc_roc, auc_pr = metrics.auc_roc, metrics.auc_pr
 
-    scores_path = heatmap_path = None
-    if out_dir is not None:
-        scores32 = scores.astype(np.float32, copy=False)
-        with staged_output(out_dir) as stage:
-            np.save(stage / "scores.npy", scores32)
-            title = f"{detector} on {scene.name}"
-            if auc_roc is not None:
-                title += f"  (AUC ROC {auc_roc:.4f}, PR {auc_pr:.4f})"
-            save_heatmap(scores32, stage / "heatmap.png", title=title, truth=truth)
-            result = DetectResult(
-                detector, path, scene.shape, seconds, auc_roc, auc_pr,
-                out_dir / "scores.npy", out_dir / "heatmap.png", params,
-            )  # fmt: skip
-            (stage / "result.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
-        return result
-    return DetectResult(
-        detector, path, scene.shape, seconds, auc_roc, auc_pr, scores_path, heatmap_path, params
-    )
+    if out_dir is None:
+        return DetectResult(
+            detector, path, scene.shape, seconds, auc_roc, auc_pr, None, None, params
+        )
+    scores32 = scores.astype(np.float32, copy=False)
+    stages: dict[str, Any] = dict(getattr(instance, "stages_", None) or {})
+    priorities = prioritise_scene(scene, scores32, stages.get("superpixels"), k=targets)
+    with staged_output(out_dir) as stage:
+        np.save(stage / "scores.npy", scores32)
+        title = f"{detector} on {scene.name}"
+        if auc_roc is not None:
+            title += f"  (AUC ROC {auc_roc:.4f}, PR {auc_pr:.4f})"
+        save_heatmap(scores32, stage / "heatmap.png", title=title, truth=truth)
+        figures = save_stage_figures(stages, colour_image(scene), stage)
+        figures["priorities"] = save_priorities(priorities, colour_image(scene), stage)
+        np.save(stage / "superpixels.npy", priorities.superpixels)
+        result = DetectResult(
+            detector, path, scene.shape, seconds, auc_roc, auc_pr,
+            out_dir / "scores.npy", out_dir / "heatmap.png", params,
+            targets=[t.to_dict() for t in priorities.targets],
+            figures={name: out_dir / p.name for name, p in figures.items()},
+        )  # fmt: skip
+        (stage / "result.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    return result
+
+
+def prioritise_scene(
+    scene: Scene,
+    scores: npt.NDArray[np.float32],
+    labels: npt.NDArray[np.int32] | None = None,
+    *,
+    k: int = 3,
+) -> Priorities:
+    """Superpixel priorities and the top-k push targets for any detector's scores.
+
+    Uses the detector's own superpixels when it made them (kmeans-ae does), else SLIC on the
+    scene's colour image, so a plugin detector gets the same targets as the built-ins.
+    """
+    if labels is None:
+        labels = superpixels(colour_image(scene))
+    return prioritise(scores, labels, scene.valid, k=k)
 
 
 def evaluate(

@@ -8,9 +8,9 @@ from .hookspecs import hookimpl
 @hookimpl
 def clutterscope_detectors() -> list[type]:
     """The built-in detectors."""
-    from clutterscope.detectors import RXDetector
+    from clutterscope.detectors import KMeansAutoencoderDetector, RXDetector
 
-    return [RXDetector]
+    return [RXDetector, KMeansAutoencoderDetector]
 
 
 @hookimpl

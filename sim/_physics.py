@@ -57,6 +57,10 @@ _TIME_STEP = 1.0 / 240.0
 _RAY_CHUNK = 16383  # pybullet returns at most MAX_RAY_INTERSECTION_BATCH_SIZE - 1 = 16383 hits
 _SETTLE_SPEED = 0.004  # m/s: below this every body counts as at rest
 _SETTLE_MAX_TIME = 4.0  # s of simulated time
+#: Half extents of the closed gripper's box, m (2 cm x 2 cm x 6 cm).
+_GRIPPER_HALF = np.array([0.01, 0.01, 0.03])
+#: Force limit of the constraint that drives the gripper, N: stiff enough to push a pile.
+_GRIPPER_MAX_FORCE = 2000.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +80,10 @@ class _Scenario:
     anomalies: tuple[_Group, ...]
     pure: tuple[_Group, ...]
     pile_radius: float
+    # Share of the anomalies dropped first, at the very bottom of the pile; the rest go in
+    # among the first `mixed_depth` of the pure objects.
+    bottom_share: float = 0.5
+    mixed_depth: float = 1.0 / 3.0
 
 
 _SCENARIOS: dict[str, _Scenario] = {
@@ -85,12 +93,12 @@ _SCENARIOS: dict[str, _Scenario] = {
             "blocks",
             "Unpainted wooden blocks with partly buried painted blocks and plastic bricks.",
             anomalies=(
-                _Group("paint_red", "box", (0.015, 0.015, 0.015), 1),
-                _Group("paint_blue", "box", (0.02, 0.012, 0.012), 1),
-                _Group("paint_yellow", "box", (0.015, 0.015, 0.015), 1),
-                _Group("paint_green", "box", (0.02, 0.012, 0.012), 1),
-                _Group("plastic_brick_red", "box", (0.016, 0.008, 0.0095), 2, 0.0, 500.0),
-                _Group("plastic_brick_blue", "box", (0.016, 0.008, 0.0095), 1, 0.0, 500.0),
+                _Group("paint_red", "box", (0.02, 0.02, 0.015), 2),
+                _Group("paint_blue", "box", (0.025, 0.015, 0.012), 2),
+                _Group("paint_yellow", "box", (0.02, 0.02, 0.015), 2),
+                _Group("paint_green", "box", (0.025, 0.015, 0.012), 2),
+                _Group("plastic_brick_red", "box", (0.016, 0.008, 0.0095), 3, 0.0, 500.0),
+                _Group("plastic_brick_blue", "box", (0.016, 0.008, 0.0095), 3, 0.0, 500.0),
             ),
             pure=(
                 _Group("wood", "box", (0.025, 0.025, 0.025), 10),
@@ -109,18 +117,22 @@ _SCENARIOS: dict[str, _Scenario] = {
         _Scenario(
             "lemons-bags",
             "Lemons contaminated with small fragments of a white plastic shopping bag.",
-            anomalies=(_Group("plastic_bag", "box", (0.025, 0.02, 0.0015), 6, 0.25, 900.0),),
+            anomalies=(_Group("plastic_bag", "box", (0.035, 0.028, 0.0015), 10, 0.25, 900.0),),
             pure=(_Group("lemon_peel", "ellipsoid", (0.036, 0.028, 0.028), 24, 0.08, 950.0),),
             pile_radius=0.12,
+            # Light bag fragments end up among the fruit rather than all under it.
+            bottom_share=0.3,
+            mixed_depth=0.8,
         ),
         _Scenario(
             "lemons-fakes",
             "Real lemons with visually identical fake lemons and yellow-green limes.",
-            anomalies=(_Group("fake_lemon", "ellipsoid", (0.036, 0.028, 0.028), 4, 0.08, 300.0),),
-            pure=(
-                _Group("lemon_peel", "ellipsoid", (0.036, 0.028, 0.028), 18, 0.08, 950.0),
-                _Group("lime_peel", "ellipsoid", (0.028, 0.025, 0.025), 5, 0.08, 950.0),
+            # Table 1 of the paper counts fakes and limes together ("Fake Lemons/Limes").
+            anomalies=(
+                _Group("fake_lemon", "ellipsoid", (0.036, 0.028, 0.028), 4, 0.08, 300.0),
+                _Group("lime_peel", "ellipsoid", (0.028, 0.025, 0.025), 3, 0.08, 950.0),
             ),
+            pure=(_Group("lemon_peel", "ellipsoid", (0.036, 0.028, 0.028), 22, 0.08, 950.0),),
             pile_radius=0.12,
         ),
     )
@@ -209,6 +221,8 @@ class PileWorld:
         c.setTimeStep(_TIME_STEP)
         c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         self.sim_time = 0.0
+        # The closed gripper while the arm is down: (body, constraint, pivot of the constraint).
+        self._gripper: tuple[int, int, FloatArray] | None = None
         self._build_static()
         self.objects: list[SimObject] = []
         self._build_pile()
@@ -320,11 +334,12 @@ class PileWorld:
         for g in spec.pure:
             pure += [(g, False)] * g.count
         queue = [pure[i] for i in rng.permutation(len(pure))]
-        # Half the anomalies go to the very bottom, the rest into the lower third of the
-        # pure objects: most are partly buried, few are fully hidden or fully exposed.
-        n_bottom = (len(anomalies) + 1) // 2
+        # Some anomalies go to the very bottom, the rest in among the lower pure objects: most
+        # are partly buried, few are fully hidden or fully exposed.
+        n_bottom = int(round(spec.bottom_share * len(anomalies)))
+        depth = max(int(spec.mixed_depth * len(pure)), 1)
         for k in rng.permutation(len(anomalies) - n_bottom):
-            queue.insert(int(rng.integers(0, max(len(pure) // 3, 1))), anomalies[n_bottom + int(k)])
+            queue.insert(int(rng.integers(0, depth)), anomalies[n_bottom + int(k)])
         queue = anomalies[:n_bottom] + queue
         z = MAT_THICKNESS + 0.03
         for k, (group, is_anomaly) in enumerate(queue):
@@ -443,6 +458,82 @@ class PileWorld:
             ids[hit] = table[bodies[hit]]
         return points, ids, normals
 
+    @property
+    def gripper_lowered(self) -> bool:
+        """Whether the closed-gripper body is in the world (the arm is down among the pile)."""
+        return self._gripper is not None
+
+    def move_gripper_along(self, points: npt.ArrayLike, *, speed: float) -> None:
+        """Drive the closed gripper kinematically through waypoints of its tip.
+
+        The closed gripper is a 2 cm x 2 cm x 6 cm box held by a stiff fixed constraint whose
+        pivot is driven along the path, so it moves kinematically while contacts still get
+        proper velocities. The body is created at the first waypoint on first use (create it
+        above the pile: it appears there instantly) and stays until :meth:`retract_gripper`,
+        so consecutive calls continue one motion; a call starts from where the last one ended.
+        The polyline is stepped at ``speed`` along its length, one physics step per
+        ``speed / 240`` metres.
+
+        Args:
+            points: (K, 3) world positions of the gripper's tip (the bottom of the box), m.
+            speed: tip speed along the path, m/s (> 0).
+
+        Raises:
+            ValueError: ``points`` is not a non-empty (K, 3) array of finite values, or
+                ``speed`` is not finite and positive.
+        """
+        tips = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(tips) == 0 or not np.all(np.isfinite(tips)):
+            raise ValueError("points must be a non-empty (K, 3) array of finite positions")
+        if not (np.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed must be finite and > 0, got {speed!r}")
+        c = self.client
+        pivots = tips + np.array([0.0, 0.0, _GRIPPER_HALF[2]])
+        if self._gripper is None:
+            shape = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=_GRIPPER_HALF.tolist())
+            body = c.createMultiBody(2.0, shape, -1, pivots[0].tolist())
+            c.changeDynamics(body, -1, lateralFriction=0.5)
+            cid = c.createConstraint(
+                body, -1, -1, -1, pybullet.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pivots[0].tolist()
+            )
+            self._gripper = (body, cid, pivots[0].copy())
+        body, cid, here = self._gripper
+        path = np.vstack([here[None], pivots])
+        lengths = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        keep = np.concatenate([[True], lengths > 0.0])
+        path, lengths = path[keep], lengths[lengths > 0.0]
+        total = float(lengths.sum())
+        steps = max(int(np.ceil(total / (speed * _TIME_STEP))), 1)
+        fraction = np.arange(1, steps + 1) / steps
+        if len(path) <= 2:
+            # One straight segment is stepped as a + (b - a) k / n, as `push` always did, so
+            # pushes replay bit for bit (the pile's response is chaotic in the last digit).
+            stepped = path[0] + (path[-1] - path[0]) * fraction[:, None]
+        else:
+            # Step by arc length over the whole polyline, so that densely sampled paths (an
+            # arm's 1 mm samples) keep the commanded speed instead of rounding up per segment.
+            arc = np.concatenate([[0.0], np.cumsum(lengths)])
+            stepped = np.stack([np.interp(fraction * total, arc, path[:, k]) for k in range(3)], 1)
+            stepped[-1] = path[-1]
+        for p in stepped:
+            c.changeConstraint(cid, p.tolist(), maxForce=_GRIPPER_MAX_FORCE)
+            self.step()
+        self._gripper = (body, cid, path[-1].copy())
+
+    def retract_gripper(self) -> None:
+        """Remove the closed gripper (the arm has lifted out) and let the pile settle.
+
+        A no-op when the gripper is not lowered.
+        """
+        if self._gripper is None:
+            return
+        c = self.client
+        body, cid, _ = self._gripper
+        c.removeConstraint(cid)
+        c.removeBody(body)
+        self._gripper = None
+        self.settle()
+
     def push(
         self,
         start_xyz: npt.ArrayLike,
@@ -454,10 +545,8 @@ class PileWorld:
     ) -> None:
         """Push the pile with the closed gripper along a straight line, then let it settle.
 
-        The closed gripper is a 2 cm x 2 cm x 6 cm box held by a stiff fixed constraint whose
-        pivot is driven along the path, so it moves kinematically while contacts still get
-        proper velocities. It approaches from ``approach`` above the start, descends, pushes
-        at constant ``speed``, lifts out and is removed.
+        The gripper (see :meth:`move_gripper_along`) approaches from ``approach`` above the
+        start, descends, pushes at constant ``speed``, lifts out and is removed.
 
         Args:
             start_xyz: start of the push, (x, y) or (x, y, z) m; z is ignored.
@@ -466,35 +555,17 @@ class PileWorld:
             speed: push speed, m/s.
             approach: approach height above the push height, m.
         """
-        c = self.client
         start = np.asarray(start_xyz, dtype=np.float64)[:2]
         end = np.asarray(end_xyz, dtype=np.float64)[:2]
-        half = np.array([0.01, 0.01, 0.03])
-        z_push = MAT_THICKNESS + height + half[2]
-        shape = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half.tolist())
-        p0 = np.array([start[0], start[1], z_push + approach])
-        body = c.createMultiBody(2.0, shape, -1, p0.tolist())
-        c.changeDynamics(body, -1, lateralFriction=0.5)
-        cid = c.createConstraint(
-            body, -1, -1, -1, pybullet.JOINT_FIXED, [0, 0, 0], [0, 0, 0], p0.tolist()
-        )
-
-        def travel(a: FloatArray, b: FloatArray, v: float) -> None:
-            steps = max(int(np.ceil(np.linalg.norm(b - a) / (v * _TIME_STEP))), 1)
-            for s in range(1, steps + 1):
-                p = a + (b - a) * (s / steps)
-                c.changeConstraint(cid, p.tolist(), maxForce=2000.0)
-                self.step()
-
-        p1 = np.array([start[0], start[1], z_push])
-        p2 = np.array([end[0], end[1], z_push])
+        z_tip = MAT_THICKNESS + height
+        p0 = np.array([start[0], start[1], z_tip + approach])
+        p1 = np.array([start[0], start[1], z_tip])
+        p2 = np.array([end[0], end[1], z_tip])
         p3 = p2 + np.array([0.0, 0.0, approach])
-        travel(p0, p1, speed)
-        travel(p1, p2, speed)
-        travel(p2, p3, speed)
-        c.removeConstraint(cid)
-        c.removeBody(body)
-        self.settle()
+        # One call per straight segment: each is stepped exactly as a single line.
+        for a, b in ((p0, p1), (p1, p2), (p2, p3)):
+            self.move_gripper_along(np.stack([a, b]), speed=speed)
+        self.retract_gripper()
         _log.debug("pushed %s -> %s at %.3f m in %s", start, end, height, self.scenario)
 
     # -- ground truth -----------------------------------------------------------------------

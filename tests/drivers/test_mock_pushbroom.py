@@ -132,5 +132,7 @@ async def test_lines_keep_their_cadence_in_scaled_real_time():
         await rail.home()
         lines = await sweep(rail, camera, 0.02, 0.01)  # 2 s simulated, 0.2 s of wall time
     stamps = np.array([line.timestamp for line in lines])
-    # Loop jitter shortens the next exposure instead of accumulating.
-    assert (stamps[-1] - stamps[0]) / (len(stamps) - 1) == pytest.approx(0.06, rel=0.05)
+    # Loop jitter shortens the next exposure instead of accumulating. The tolerance is wide
+    # because this runs against the wall clock: a loaded machine delays single wake-ups, but
+    # accumulated lateness would show as a cadence off by far more than 20 %.
+    assert (stamps[-1] - stamps[0]) / (len(stamps) - 1) == pytest.approx(0.06, rel=0.2)

@@ -91,6 +91,11 @@ def test_installed_example_detects_planted_anomalies_through_the_cli(installed, 
     assert report["auc_roc"] >= 0.9
     assert 0 < report["auc_pr"] <= 1
     assert Path(report["scores"]).exists()
+    # The plugin gets the same superpixel priorities and push targets as the built-ins.
+    assert 1 <= len(report["targets"]) <= 3
+    first = report["targets"][0]
+    assert first["priority"] > 0 and len(first["centroid_px"]) == 2
+    assert Path(report["figures"]["priorities"]).is_file()
 
 
 @pytest.mark.slow

@@ -32,6 +32,9 @@ class Detector:
         raise NotImplementedError
 """
 
+# What clutterscope itself registers, through the same hooks as any plugin.
+BUILT_IN_DETECTORS = ["kmeans-ae", "rx"]
+
 
 def detector_plugin(name: str, returns: str = "[Detector]") -> str:
     """Source of a plugin module offering one detector class called `name`."""
@@ -99,7 +102,7 @@ def test_entry_points_can_be_switched_off_for_hermetic_runs(plugin_site):
 
     registry = load_registry(entry_points=False)
 
-    assert registry.names("detector") == ["rx"]
+    assert registry.names("detector") == BUILT_IN_DETECTORS
 
 
 def test_entry_point_may_name_an_object_inside_a_module(plugin_site):
@@ -148,7 +151,7 @@ def test_plugin_that_fails_to_import_is_reported_and_skipped(plugin_site, source
         "plugin": "bad",
         "error": broken.error,
     }
-    assert registry.names("detector") == ["good", "rx"]
+    assert registry.names("detector") == sorted(["good", *BUILT_IN_DETECTORS])
 
 
 def test_entry_point_naming_a_missing_attribute_is_reported_and_skipped(plugin_site):
@@ -162,7 +165,7 @@ def test_entry_point_naming_a_missing_attribute_is_reported_and_skipped(plugin_s
 
     [broken] = broken_for(registry, "acme-typo")
     assert broken.error.startswith("AttributeError")
-    assert registry.names("detector") == ["rx"]
+    assert registry.names("detector") == BUILT_IN_DETECTORS
 
 
 @pytest.mark.parametrize(
@@ -200,7 +203,7 @@ def test_hook_that_returns_garbage_is_reported_and_skipped(plugin_site, returns,
     [broken] = broken_for(registry, "acme-garbage")
     assert broken.plugin == "junk.clutterscope_detectors()"
     assert problem in broken.error
-    assert registry.names("detector") == ["good", "rx"]
+    assert registry.names("detector") == sorted(["good", *BUILT_IN_DETECTORS])
 
 
 def test_one_bad_item_does_not_hide_the_good_ones_returned_beside_it(plugin_site):
@@ -233,7 +236,7 @@ def test_hook_that_raises_is_reported_and_the_plugins_other_hooks_still_work(plu
     assert broken.plugin == "r.clutterscope_detectors()"
     assert broken.error.startswith("ZeroDivisionError")
     assert registry.get("planner", "sideways").distribution == "acme-raises"
-    assert registry.names("detector") == ["good", "rx"]
+    assert registry.names("detector") == sorted(["good", *BUILT_IN_DETECTORS])
 
 
 def test_hookimpl_with_an_unknown_hook_name_is_broken(plugin_site):
@@ -249,7 +252,7 @@ def test_hookimpl_with_an_unknown_hook_name_is_broken(plugin_site):
     [broken] = broken_for(registry, "acme-typo")
     assert broken.plugin == "t"
     assert "unknown hook 'clutterscope_detector'" in broken.error
-    assert registry.names("detector") == ["before", "good", "rx"]
+    assert registry.names("detector") == sorted(["before", "good", *BUILT_IN_DETECTORS])
 
 
 def test_plugin_with_an_unknown_hook_keeps_none_of_its_hooks(plugin_site):
@@ -259,7 +262,7 @@ def test_plugin_with_an_unknown_hook_keeps_none_of_its_hooks(plugin_site):
     registry = load_registry()
 
     assert "unknown hook 'clutterscope_planner'" in broken_for(registry, "acme-half")[0].error
-    assert registry.names("detector") == ["rx"]
+    assert registry.names("detector") == BUILT_IN_DETECTORS
 
 
 def test_hookimpl_with_arguments_the_spec_lacks_is_broken(plugin_site):
@@ -273,7 +276,7 @@ def test_hookimpl_with_arguments_the_spec_lacks_is_broken(plugin_site):
     registry = load_registry()
 
     assert "config" in broken_for(registry, "acme-greedy")[0].error
-    assert registry.names("detector") == ["rx"]
+    assert registry.names("detector") == BUILT_IN_DETECTORS
 
 
 def test_two_entry_points_naming_one_module_register_it_once(plugin_site):
@@ -338,7 +341,9 @@ def test_unknown_name_raises_and_lists_what_is_available(plugin_site):
 
     registry = load_registry()
 
-    with pytest.raises(UnknownPluginError, match=r"unknown detector 'nope'; available: good, rx"):
+    with pytest.raises(
+        UnknownPluginError, match=r"unknown detector 'nope'; available: good, kmeans-ae, rx"
+    ):
         registry.detector("nope")
     with pytest.raises(UnknownPluginError, match="available: none"):
         registry.planner("nope")

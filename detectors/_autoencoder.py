@@ -1,0 +1,217 @@
+"""Stage two: a small fully connected autoencoder scoring pixels by reconstruction error.
+
+Paper.md 5.3: B bands -> 20 latent units -> B, ReLU, trained with mean squared error on the
+pure pixels only, at most 20 epochs with early stopping (patience 5) on a held-out part of
+them; the anomaly score is the mean absolute reconstruction error. Spectra are standardised
+per band with the training pixels' statistics first, so every band counts by its own spread
+(a reconstruction error is then in units of the pure class's standard deviation).
+
+torch is imported inside the functions: the detectors package must import without it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["AutoencoderModel", "TrainingReport", "load_model", "train_autoencoder"]
+
+_SCORE_BATCH = 65536
+_FORMAT = "clutterscope-autoencoder"
+
+
+@dataclass(frozen=True)
+class TrainingReport:
+    """How training went.
+
+    Attributes:
+        epochs: Epochs run.
+        best_epoch: The epoch whose weights were kept (lowest validation loss), from 1.
+        train_loss: Mean training MSE per epoch.
+        validation_loss: Validation MSE per epoch.
+        n_train: Training pixels.
+        n_validation: Held-out pixels.
+    """
+
+    epochs: int
+    best_epoch: int
+    train_loss: list[float]
+    validation_loss: list[float]
+    n_train: int
+    n_validation: int
+
+
+class AutoencoderModel:
+    """A trained autoencoder with its input standardisation; scores spectra.
+
+    Build one with `train_autoencoder` or `load_model`.
+    """
+
+    def __init__(
+        self,
+        network: torch.nn.Module,
+        mean: npt.NDArray[np.float32],
+        scale: npt.NDArray[np.float32],
+        config: dict[str, Any],
+    ) -> None:
+        self.network = network
+        self.mean = mean
+        self.scale = scale
+        self.config = config
+
+    @property
+    def bands(self) -> int:
+        """Input bands the model was trained on."""
+        return int(self.mean.shape[0])
+
+    def score(self, spectra: npt.NDArray[np.floating]) -> npt.NDArray[np.float32]:
+        """Mean absolute reconstruction error of each (N, B) spectrum, standardised units."""
+        import torch
+
+        out = np.empty(len(spectra), dtype=np.float32)
+        self.network.eval()
+        with torch.inference_mode():
+            for start in range(0, len(spectra), _SCORE_BATCH):
+                batch = (np.asarray(spectra[start : start + _SCORE_BATCH]) - self.mean) / self.scale
+                inputs = torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32))
+                error = (self.network(inputs) - inputs).abs().mean(dim=1)
+                out[start : start + len(batch)] = error.numpy()
+        return out
+
+    def save(self, path: str | Path) -> None:
+        """Write weights, standardisation and architecture to one file (torch.save)."""
+        import torch
+
+        torch.save(
+            {
+                "format": _FORMAT,
+                "config": self.config,
+                "mean": torch.from_numpy(self.mean),
+                "scale": torch.from_numpy(self.scale),
+                "state": self.network.state_dict(),
+            },
+            str(path),
+        )
+
+
+def load_model(path: str | Path) -> AutoencoderModel:
+    """Read a model written by `AutoencoderModel.save`.
+
+    Raises:
+        ValueError: If the file is not such a model.
+    """
+    import torch
+
+    try:
+        saved = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises pickle, zip and runtime errors for bad files
+        raise ValueError(f"{path}: not a readable autoencoder model ({exc})") from exc
+    if not isinstance(saved, dict) or saved.get("format") != _FORMAT:
+        raise ValueError(f"{path}: not a clutterscope autoencoder model")
+    config = dict(saved["config"])
+    network = _network(int(config["bands"]), int(config["hidden"]), int(config["latent"]))
+    network.load_state_dict(saved["state"])
+    return AutoencoderModel(network, saved["mean"].numpy(), saved["scale"].numpy(), config)
+
+
+def train_autoencoder(
+    spectra: npt.NDArray[np.floating],
+    *,
+    latent: int = 20,
+    hidden: int = 0,
+    max_epochs: int = 20,
+    patience: int = 5,
+    validation_fraction: float = 0.2,
+    batch_size: int = 256,
+    learning_rate: float = 2e-3,
+    random_state: int = 0,
+    on_epoch: Callable[[int, float, float], None] | None = None,
+) -> tuple[AutoencoderModel, TrainingReport]:
+    """Train on (N, B) spectra with MSE; keep the weights of the best validation epoch.
+
+    Deterministic for a given `random_state` on the CPU: the weights' initialisation and the
+    batch order come from generators seeded with it, inside `torch.random.fork_rng` so the
+    caller's global RNG state is left alone.
+    """
+    import torch
+
+    spectra = np.asarray(spectra, dtype=np.float32)
+    n, bands = spectra.shape
+    if n < 10:
+        raise ValueError(f"the autoencoder needs at least 10 training spectra, got {n}")
+    rng = np.random.default_rng(random_state)
+    order = rng.permutation(n)
+    n_validation = max(1, int(round(validation_fraction * n)))
+    validation, train = spectra[order[:n_validation]], spectra[order[n_validation:]]
+    mean = train.mean(axis=0)
+    scale = train.std(axis=0)
+    scale = np.where(scale > 1e-12 * max(float(scale.max()), 1e-30), scale, 1.0).astype(np.float32)
+    train_t = torch.from_numpy((train - mean) / scale)
+    validation_t = torch.from_numpy((validation - mean) / scale)
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(random_state)
+        network = _network(bands, hidden, latent)
+        optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
+        loss_fn = torch.nn.MSELoss()
+        generator = torch.Generator().manual_seed(random_state)
+        best_loss, best_epoch, best_state = float("inf"), 0, network.state_dict()
+        train_losses: list[float] = []
+        validation_losses: list[float] = []
+        for epoch in range(1, max_epochs + 1):
+            network.train()
+            permutation = torch.randperm(len(train_t), generator=generator)
+            total = 0.0
+            for start in range(0, len(train_t), batch_size):
+                batch = train_t[permutation[start : start + batch_size]]
+                optimiser.zero_grad()
+                loss = loss_fn(network(batch), batch)
+                loss.backward()
+                optimiser.step()
+                total += float(loss.detach()) * len(batch)
+            network.eval()
+            with torch.inference_mode():
+                validation_loss = float(loss_fn(network(validation_t), validation_t))
+            train_losses.append(total / len(train_t))
+            validation_losses.append(validation_loss)
+            if on_epoch is not None:
+                on_epoch(epoch, train_losses[-1], validation_loss)
+            if validation_loss < best_loss:
+                best_loss, best_epoch = validation_loss, epoch
+                best_state = {k: v.clone() for k, v in network.state_dict().items()}
+            elif epoch - best_epoch >= patience:
+                break
+        network.load_state_dict(best_state)
+    config = {"bands": bands, "hidden": hidden, "latent": latent}
+    report = TrainingReport(
+        epochs=len(train_losses),
+        best_epoch=best_epoch,
+        train_loss=train_losses,
+        validation_loss=validation_losses,
+        n_train=len(train),
+        n_validation=len(validation),
+    )
+    return AutoencoderModel(network, mean.astype(np.float32), scale, config), report
+
+
+def _network(bands: int, hidden: int, latent: int) -> torch.nn.Module:
+    import torch
+
+    layers: list[torch.nn.Module] = []
+    widths = [bands, hidden, latent] if hidden else [bands, latent]
+    for a, b in zip(widths[:-1], widths[1:], strict=True):
+        layers += [torch.nn.Linear(a, b), torch.nn.ReLU()]
+    back = widths[::-1]
+    for i, (a, b) in enumerate(zip(back[:-1], back[1:], strict=True)):
+        layers.append(torch.nn.Linear(a, b))
+        if i < len(back) - 2:
+            layers.append(torch.nn.ReLU())
+    return torch.nn.Sequential(*layers)

@@ -1,0 +1,184 @@
+"""`kmeans-ae`: the paper's two-stage detector (paper.md 5, 8.4).
+
+Stage one pre-labels the scene without supervision (MNF, k-means, superpixel vote; see
+`_prelabel`), stage two trains an autoencoder on the pure pixels and scores every pixel by its
+reconstruction error (`_autoencoder`). With `training="all"` stage one is skipped and the
+autoencoder sees every valid pixel: the ablation of section 8.4.
+
+Subsampling: neither k-means nor the autoencoder needs every pure pixel of a 3-megapixel
+frame. The autoencoder trains on at most `max_train_pixels` pure pixels drawn uniformly (32,768
+by default: ~20,000 weights, over a hundred spectra per weight, and on the benchmark and
+simulated scenes larger samples changed no AUC in the third decimal, see
+benchmarks/bench_kmeans_ae.py); every valid pixel is still scored.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal, Self
+
+import numpy as np
+import numpy.typing as npt
+
+from ._autoencoder import AutoencoderModel, TrainingReport, load_model, train_autoencoder
+from ._base import BaseDetector
+from ._prelabel import PAPER_PURITY_WEIGHT, fit_mnf, kmeans_prelabels, pure_superpixels
+from ._regions import colour_image, superpixels
+from ._scene import Scene, SceneError
+
+__all__ = ["KMeansAutoencoderDetector"]
+
+Training = Literal["pure", "all"]
+_MIN_PURE_PIXELS = 64
+_SCORE_ROWS = 256  # rows of the cube scored at once: bounds the float32 working copy
+
+
+class KMeansAutoencoderDetector(BaseDetector):
+    """Two-stage anomaly detector: k-means pre-labels, autoencoder scores (paper.md 5).
+
+    Args:
+        n_components: MNF components k-means works on (paper: 10).
+        n_clusters: k-means classes counting no-signal (paper: 4).
+        n_superpixels: SLIC superpixels; None adapts to the scene (1,000 on a large frame).
+        compactness: SLIC's spatial weight m (paper: 10).
+        purity_weight: weight of non-anomalous pixels in the superpixel vote (paper: 0.80).
+        training: "pure" (the two-stage method) or "all" (section 8.4's ablation).
+        latent: autoencoder latent units (paper: 20).
+        hidden: units of a hidden layer on each side of the latent one; 0 (the default) for
+            the plain B -> latent -> B network, which generalises less to unseen spectra.
+        max_epochs: training epochs at most (paper: 20).
+        patience: epochs without validation improvement before stopping (paper: 5).
+        max_train_pixels: training pixels at most (a uniform sample of the pure pixels).
+        model: a saved model file: loaded and used without training when it exists; written
+            after training when it does not.
+        random_state: seed of every random choice (k-means, sampling, weights, batches).
+    """
+
+    name = "kmeans-ae"
+
+    def __init__(
+        self,
+        *,
+        n_components: int = 10,
+        n_clusters: int = 4,
+        n_superpixels: int | None = None,
+        compactness: float = 10.0,
+        purity_weight: float = PAPER_PURITY_WEIGHT,
+        training: Training = "pure",
+        latent: int = 20,
+        hidden: int = 0,
+        max_epochs: int = 20,
+        patience: int = 5,
+        max_train_pixels: int = 32768,
+        model: str | None = None,
+        random_state: int = 0,
+    ) -> None:
+        self.n_components = n_components
+        self.n_clusters = n_clusters
+        self.n_superpixels = n_superpixels
+        self.compactness = compactness
+        self.purity_weight = purity_weight
+        self.training = training
+        self.latent = latent
+        self.hidden = hidden
+        self.max_epochs = max_epochs
+        self.patience = patience
+        self.max_train_pixels = max_train_pixels
+        self.model = model
+        self.random_state = random_state
+
+    def fit(self, scene: Scene) -> Self:
+        """Pre-label the scene (unless ablated) and train, or load, the autoencoder."""
+        self._check_params()
+        self.stages_: dict[str, npt.NDArray[Any]] = {}
+        model_path = Path(self.model) if self.model else None
+        if self.training == "pure":
+            training_mask = self._stage_one(scene)
+        else:
+            training_mask = scene.valid
+        if model_path is not None and model_path.exists():
+            self.model_ = load_model(model_path)
+            if self.model_.bands != scene.shape[2]:
+                raise SceneError(
+                    f"model {model_path} was trained on {self.model_.bands} bands; scene "
+                    f"{scene.name!r} has {scene.shape[2]}"
+                )
+            self.training_report_: TrainingReport | None = None
+            return self
+        spectra = self._training_sample(scene, training_mask)
+        self.model_, self.training_report_ = train_autoencoder(
+            spectra,
+            latent=self.latent,
+            hidden=self.hidden,
+            max_epochs=self.max_epochs,
+            patience=self.patience,
+            random_state=self.random_state,
+        )
+        if model_path is not None:
+            self.model_.save(model_path)
+        return self
+
+    def score(self, scene: Scene) -> npt.NDArray[np.float32]:
+        """Mean absolute reconstruction error of every valid pixel; NaN outside valid."""
+        self._check_fitted("model_")
+        model: AutoencoderModel = self.model_
+        height, width, bands = scene.shape
+        if bands != model.bands:
+            raise SceneError(
+                f"kmeans-ae was fitted on {model.bands} bands; scene {scene.name!r} has {bands}"
+            )
+        scores = np.full((height, width), np.nan, dtype=np.float32)
+        for start in range(0, height, _SCORE_ROWS):
+            rows = slice(start, start + _SCORE_ROWS)
+            mask = scene.valid[rows]
+            if mask.any():
+                scores[rows][mask] = model.score(scene.cube[rows][mask])
+        return scores
+
+    # -- stage one --------------------------------------------------------------------------
+
+    def _stage_one(self, scene: Scene) -> npt.NDArray[np.bool_]:
+        mnf = fit_mnf(scene, self.n_components, random_state=self.random_state)
+        components = mnf.transform(scene)
+        labels = kmeans_prelabels(
+            components, scene.valid, self.n_clusters, random_state=self.random_state
+        )
+        segments = superpixels(
+            colour_image(scene), n_segments=self.n_superpixels, compactness=self.compactness
+        )
+        pure = pure_superpixels(labels.anomaly, scene.valid, segments, weight=self.purity_weight)
+        self.mnf_ = mnf
+        self.cluster_sizes_ = labels.cluster_sizes
+        self.stages_ = {
+            "mnf": components[:, :, :3],
+            "kmeans_labels": labels.ranked,
+            "superpixels": segments,
+            "pure_mask": pure,
+        }
+        if int(pure.sum()) < _MIN_PURE_PIXELS:
+            raise SceneError(
+                f"stage one left {int(pure.sum())} pure pixels in scene {scene.name!r}: too few "
+                "to train on (try purity_weight closer to 1, or training=all)"
+            )
+        return pure
+
+    def _training_sample(
+        self, scene: Scene, mask: npt.NDArray[np.bool_]
+    ) -> npt.NDArray[np.float32]:
+        flat = np.flatnonzero(mask.reshape(-1))
+        rng = np.random.default_rng(self.random_state)
+        if len(flat) > self.max_train_pixels:
+            flat = np.sort(rng.choice(flat, self.max_train_pixels, replace=False))
+        pixels = scene.cube.reshape(-1, scene.shape[2])
+        return np.asarray(pixels[flat], dtype=np.float32)
+
+    def _check_params(self) -> None:
+        if self.training not in ("pure", "all"):
+            raise ValueError(f"training must be 'pure' or 'all', got {self.training!r}")
+        for name in ("n_components", "latent", "max_epochs", "patience", "max_train_pixels"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.n_clusters < 2:
+            raise ValueError(f"n_clusters must be at least 2, got {self.n_clusters}")
+        if not 0.0 < self.purity_weight <= 1.0:
+            raise ValueError(f"purity_weight must be in (0, 1], got {self.purity_weight}")

@@ -1,0 +1,187 @@
+"""Stage one of the two-stage detector: MNF, k-means pre-labels, superpixel purity (paper 5.1-5.2).
+
+The cube is reduced by the minimum noise fraction (noise-adjusted PCA) to a few components,
+clustered by mini-batch k-means, and the clusters ranked by size into the paper's classes
+{no-signal, background, base material, anomalies}. Superpixels of the colour image then vote:
+a superpixel is pure unless its anomaly-labelled pixels outweigh 0.80 of the others, and the
+pure pixels train stage two.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from ._rx import pixel_statistics
+from ._scene import Scene, SceneError
+
+__all__ = ["MNF", "PreLabels", "fit_mnf", "kmeans_prelabels", "pure_superpixels"]
+
+#: The paper's weighting of non-anomalous pixels in the superpixel vote.
+PAPER_PURITY_WEIGHT = 0.80
+# Pixel pairs used for the noise covariance: differences of neighbours are estimated well from
+# a few hundred thousand pairs, and the noise statistics are what set the MNF basis.
+_NOISE_PAIRS = 200_000
+# Pixels k-means is fitted on; every valid pixel is then assigned to the nearest centre.
+# Four centres in ten dimensions are pinned down by far fewer; 100,000 keeps the smallest
+# (anomaly) cluster represented by hundreds of pixels even when it is 1 % of the scene.
+_KMEANS_FIT_PIXELS = 100_000
+_CHUNK = 65536
+
+
+@dataclass(frozen=True, eq=False)
+class MNF:
+    """A fitted minimum-noise-fraction transform.
+
+    Attributes:
+        mean: (B,) mean spectrum.
+        components: (B, K) projection; columns ordered by decreasing signal-to-noise.
+        snr: (K,) the generalised eigenvalues (signal over noise variance) of the columns.
+    """
+
+    mean: npt.NDArray[np.float64]
+    components: npt.NDArray[np.float64]
+    snr: npt.NDArray[np.float64]
+
+    def transform(self, scene: Scene) -> npt.NDArray[np.float32]:
+        """(H, W, K) float32 MNF components of every pixel, NaN outside valid."""
+        height, width, bands = scene.shape
+        pixels = scene.cube.reshape(-1, bands)
+        valid = scene.valid.reshape(-1)
+        out = np.full((height * width, self.components.shape[1]), np.nan, dtype=np.float32)
+        projection = self.components.astype(np.float32)
+        mean = self.mean.astype(np.float32)
+        for start in range(0, pixels.shape[0], _CHUNK):
+            block = slice(start, start + _CHUNK)
+            mask = valid[block]
+            if mask.any():
+                out[block][mask] = (pixels[block][mask] - mean) @ projection
+        return out.reshape(height, width, -1)
+
+
+@dataclass(frozen=True, eq=False)
+class PreLabels:
+    """Stage one's result.
+
+    Attributes:
+        ranked: (H, W) int8 class by cluster size: 0 = largest cluster, and so on; -1 where
+            the scene has no signal (invalid pixels are the paper's no-signal class).
+        anomaly: (H, W) bool, the pixels of the anomaly class (the smallest cluster).
+        cluster_sizes: Pixels per ranked cluster, largest first.
+    """
+
+    ranked: npt.NDArray[np.int8]
+    anomaly: npt.NDArray[np.bool_]
+    cluster_sizes: list[int]
+
+
+def fit_mnf(scene: Scene, n_components: int, *, random_state: int = 0) -> MNF:
+    """Fit an MNF transform to the scene's valid pixels.
+
+    The noise covariance comes from differences of horizontally neighbouring valid pixels
+    (half their covariance, as for independent noise), the signal covariance from all valid
+    pixels (the chunked estimate RX uses); the transform solves the generalised eigenproblem
+    signal v = snr * noise v with scipy and keeps the `n_components` of highest SNR.
+
+    `spectral.mnf` implements the same transform, but computes its statistics in float64
+    over the whole cube at once, which is several times slower and larger on a workcell cube.
+    """
+    import scipy.linalg
+
+    height, width, bands = scene.shape
+    n_components = min(n_components, bands)
+    mean, signal = pixel_statistics(scene)
+    noise = _noise_covariance(scene, random_state)
+    # A ridge keeps the problem definite where the noise vanishes in some direction (clean
+    # synthetic data, clipped bands).
+    ridge = 1e-9 * float(np.trace(noise)) / bands + 1e-30
+    values, vectors = scipy.linalg.eigh(signal, noise + ridge * np.eye(bands))
+    order = np.argsort(values)[::-1][:n_components]
+    return MNF(mean=mean, components=vectors[:, order], snr=values[order])
+
+
+def kmeans_prelabels(
+    components: npt.NDArray[np.float32],
+    valid: npt.NDArray[np.bool_],
+    n_clusters: int,
+    *,
+    random_state: int = 0,
+) -> PreLabels:
+    """Cluster the MNF components with mini-batch k-means and rank the clusters by size.
+
+    The paper clusters into four classes counting no-signal; here the invalid pixels already
+    are the no-signal class, so when the scene has any, the valid pixels are clustered into
+    `n_clusters - 1` and the ranking continues below them. The smallest cluster is the
+    anomaly class.
+    """
+    from sklearn.cluster import MiniBatchKMeans
+
+    values = components[valid]
+    if len(values) < n_clusters:
+        raise SceneError(f"k-means needs at least {n_clusters} valid pixels, got {len(values)}")
+    has_no_signal = not valid.all()
+    k = max(2, n_clusters - 1) if has_no_signal else n_clusters
+    rng = np.random.default_rng(random_state)
+    sample = values
+    if len(values) > _KMEANS_FIT_PIXELS:
+        sample = values[rng.choice(len(values), _KMEANS_FIT_PIXELS, replace=False)]
+    model = MiniBatchKMeans(n_clusters=k, random_state=random_state, n_init=3, batch_size=4096).fit(
+        sample
+    )
+    labels = model.predict(values)
+    sizes = np.bincount(labels, minlength=k)
+    rank_of = np.empty(k, dtype=np.int8)
+    rank_of[np.argsort(-sizes, kind="stable")] = np.arange(k)
+    ranked = np.full(valid.shape, -1, dtype=np.int8)
+    ranked[valid] = rank_of[labels]
+    return PreLabels(
+        ranked=ranked,
+        anomaly=ranked == k - 1,
+        cluster_sizes=sorted((int(s) for s in sizes), reverse=True),
+    )
+
+
+def pure_superpixels(
+    anomaly: npt.NDArray[np.bool_],
+    valid: npt.NDArray[np.bool_],
+    labels: npt.NDArray[np.int32],
+    *,
+    weight: float = PAPER_PURITY_WEIGHT,
+) -> npt.NDArray[np.bool_]:
+    """The paper's weighted majority per superpixel: pure unless anomalies > weight * others.
+
+    Returns:
+        (H, W) bool mask of valid pixels in pure superpixels (the autoencoder's training set).
+    """
+    n_labels = int(labels.max()) + 1
+    anomalous = np.bincount(labels[valid & anomaly], minlength=n_labels)
+    others = np.bincount(labels[valid & ~anomaly], minlength=n_labels)
+    pure_label = weight * others >= anomalous
+    return pure_label[labels] & valid
+
+
+def _noise_covariance(scene: Scene, random_state: int) -> npt.NDArray[np.float64]:
+    height, width, bands = scene.shape
+    if width < 2:
+        raise SceneError(f"scene {scene.name!r} is one pixel wide: no neighbours for MNF noise")
+    pair_valid = scene.valid[:, 1:] & scene.valid[:, :-1]
+    rows = np.flatnonzero(pair_valid.any(axis=1))
+    if rows.size == 0:
+        raise SceneError(f"scene {scene.name!r} has no neighbouring valid pixels")
+    # Whole rows, evenly spread, until about _NOISE_PAIRS pairs: cheap to slice from a memmap.
+    per_row = max(int(pair_valid[rows].sum(axis=1).mean()), 1)
+    step = max(1, int(np.ceil(rows.size * per_row / _NOISE_PAIRS)))
+    offset = int(np.random.default_rng(random_state).integers(step))
+    gram = np.zeros((bands, bands))
+    total = np.zeros(bands)
+    count = 0
+    for row in rows[offset::step]:
+        line = np.asarray(scene.cube[row], dtype=np.float64)
+        difference = (line[1:] - line[:-1])[pair_valid[row]]
+        gram += difference.T @ difference
+        total += difference.sum(axis=0)
+        count += len(difference)
+    mean = total / count
+    return (gram / count - np.outer(mean, mean)) / 2.0

@@ -1,0 +1,523 @@
+r"""`SimulatedCell`: the five mock drivers wired to one simulated workcell.
+
+One `PileWorld` (the pile in pybullet), one `SimClock` and the lamp, rail, pushbroom, ToF and
+arm mocks, with the simulation's renderers injected: the pushbroom sees the pile from where
+the rail and the arm hold it, under the lamp's current warm-up, and the arm's executed path
+drives the closed gripper through the physics whenever the tip is down among the pile.
+
+Geometry (all in metres; the simulation's world frame, `clutterscope.sim`):
+
+```
+side view (x, z), the rail runs into the page
+
+            flange, base_T_tool from FK
+   base  o--------o
+  [====]/          \ |
+  [====]  0.40 m   [##]--o  cameras: tool_T_camera, 0.70 m above the table
+  [====]  above     ||
+  [====]  the table || tip: tool_T_tip, 0.15 m below the flange
+==[====]== carriage  v
+--------------+--------------------------------------- table, z = 0 (mat top 4 mm)
+  x = 0       x = 0.10       x = 0.40 (pile)       x = 0.70: the mat
+
+top view (x, y)
+
+  y = +0.5  B   rail position r = 0 (rail home)         B: the base, y = 0.5 - r
+  y = +0.3      +--------------- mat ---------------+
+                |     p1      p2      p3            |   passes: cameras at x = 0.30,
+  y =  0.0  B   |     :     (pile)     :            |   0.40, 0.50, sweeping towards -y
+                |     v       v       v             |   as r grows
+  y = -0.3      +-----------------------------------+
+  y = -0.5  B   r = 1
+            x = 0     0.30    0.40    0.50          0.70
+```
+
+- World frame: x forward over the table, y along the rail, z up; z = 0 is the table plane
+  and the black mat's top, where objects rest, is `CellGeometry.mat_top` (4 mm) above it.
+- `world_T_base(r)`: the UR3e's controller `base` frame sits on the rail carriage at
+  (`base_x`, y, `base_height`), yawed by pi so that the arm's natural front (base -x)
+  faces the table; y = `rail_direction * (r - rail_centre)`, so rail position 0.5 puts the
+  base at the world origin's y and increasing rail positions sweep towards -y, the direction
+  the simulation's passes scan in.
+- `base_T_tool`: the flange from the UR3e forward kinematics (`Ur3eKinematics`).
+- `tool_T_camera`: one pose for both co-aligned cameras (the ToF and the pushbroom look
+  through the same window in the simulation), 6 cm ahead of the flange axis and 2 cm below
+  the flange face, rotated so that with the tool pointing down (the flange orientation of
+  `HOME_JOINTS`) the camera has the simulation's look-down orientation (`look_down_pose`).
+- `tool_T_tip`: the closed gripper's fingertips, 0.15 m along the flange's z.
+
+The base is mounted 0.40 m above the table at x = 0 (the paper's robot base is the origin of
+x): a UR3e reaches 0.32 m up to hold the cameras 0.70 m above the table over x = 0.30 to
+0.50 (the three default passes and the ToF home pose), and takes the flange 0.24 m below
+the base to put the tip 1 cm above the mat. With the base in line (in y) with the target,
+the tip reaches 1 cm above the mat out to x = 0.375 over +/- 0.25 m of y, x = 0.40 over
++/- 0.20 m, x = 0.425 over +/- 0.15 m and x = 0.45 over +/- 0.05 m, and not at x = 0.475 or
+beyond: the near two thirds of the pile (x = 0.28 to 0.52) are pushable and its far edge is
+refused, as on the paper's cell, whose arm could only push near its base. The rail extends
+reach along y only.
+
+Timing: the arm's executed path reaches the physics as the move runs (at the arm's 20 ms
+checks of simulated time); the physics steps synchronously inside those checks. The rail is
+assumed still while the gripper is down (the cycle pushes with the rail stopped).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from contextlib import AsyncExitStack
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+import numpy.typing as npt
+
+from clutterscope.sim import (
+    CAMERA_WAVELENGTHS,
+    DEFAULT_LINE_INTRINSICS,
+    DEFAULT_TOF_INTRINSICS,
+    PassPlan,
+    PileWorld,
+    PushbroomSensor,
+    look_down_pose,
+    render_line,
+    render_tof,
+)
+
+# Not re-exported by clutterscope.sim but fixed by it: the ToF home position, the mat's top
+# and the lamp's warm-up constant, which the cell must agree with.
+from clutterscope.sim._camera import DEFAULT_TOF_POSITION
+from clutterscope.sim._physics import MAT_THICKNESS
+from clutterscope.sim._spectra import LAMP_WARMUP_TIME_CONSTANT
+
+from ._clock import SimClock
+from ._errors import DriverCommandError
+from ._faults import FaultConfig
+from ._mock_arm import HOME_JOINTS, MockArm, MockArmConfig
+from ._mock_lamp import MockLamp, MockLampConfig
+from ._mock_pushbroom import MockPushbroom, MockPushbroomConfig
+from ._mock_rail import MockRail, MockRailConfig
+from ._mock_tof import MockTof, MockTofConfig
+from ._protocol import DeviceKind, TofFrame
+from ._ur3e import IkStatus, Ur3eKinematics
+
+__all__ = ["CellGeometry", "ScanPose", "SimulatedCell"]
+
+logger = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+_KINDS: tuple[DeviceKind, ...] = ("lamp", "rail", "pushbroom", "tof", "arm")
+
+# Upper bound, in metres per radian, on how far the gripper tip moves per radian of any joint
+# (the flange's farthest distance from a joint axis plus the tip): bounds how low a joint-space
+# segment can dip between its ends, and so how finely it is sampled.
+_TIP_LEVER = 0.95
+# Spacing, in metres, of the tip path handed to the physics.
+_TIP_STEP = 0.001
+
+
+@dataclass(frozen=True)
+class ScanPose:
+    """Where a pushbroom pass puts the rail and the arm.
+
+    Attributes:
+        rail_start: Rail position of the pass's first line, m.
+        rail_end: Rail position of its last line, m.
+        base_T_tool: Flange pose in the arm's base frame during the pass, (4, 4).
+    """
+
+    rail_start: float
+    rail_end: float
+    base_T_tool: FloatArray  # noqa: N815 -- frames naming
+
+
+@dataclass(frozen=True)
+class CellGeometry:
+    """The simulated cell's fixed transforms (see the module docstring's sketch).
+
+    Attributes:
+        base_x: World x of the arm's base, m.
+        base_height: World z of the arm's base above the table plane, m.
+        base_yaw: Rotation of the base frame about world z, rad (pi: base -x faces +x).
+        rail_centre: Rail position at which the base is at world y = 0, m.
+        rail_direction: +1 or -1: the world y direction a growing rail position moves in.
+        camera_offset: Camera centre in the tool (flange) frame, m.
+        tip_length: Closed-gripper tip distance along the flange's z, m.
+        mat_top: Height of the mat's top above the table plane, m.
+        contact_height: Tip height above the mat below which the gripper is in the physics, m.
+        tool_down: Flange orientation, in the base frame, that counts as "pointing down":
+            rows of base_R_tool (that of `HOME_JOINTS`).
+    """
+
+    base_x: float = 0.0
+    base_height: float = 0.40
+    base_yaw: float = math.pi
+    rail_centre: float = 0.5
+    rail_direction: float = -1.0
+    camera_offset: tuple[float, float, float] = (0.0, -0.06, 0.02)
+    tip_length: float = 0.15
+    mat_top: float = MAT_THICKNESS
+    contact_height: float = 0.12
+    tool_down: tuple[tuple[float, float, float], ...] = (
+        (0.0, 1.0, 0.0),
+        (1.0, 0.0, 0.0),
+        (0.0, 0.0, -1.0),
+    )
+
+    def world_T_base(self, rail_position: float) -> FloatArray:  # noqa: N802 -- frames naming
+        """The arm's base frame in the world with the carriage at `rail_position` (m)."""
+        c, s = math.cos(self.base_yaw), math.sin(self.base_yaw)
+        pose = np.eye(4)
+        pose[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+        pose[:3, 3] = (
+            self.base_x,
+            self.rail_direction * (rail_position - self.rail_centre),
+            self.base_height,
+        )
+        return pose
+
+    def rail_position_for_base_y(self, y: float) -> float:
+        """The rail position that puts the base at world y = `y` (m)."""
+        return self.rail_centre + y / self.rail_direction
+
+    @property
+    def base_R_tool_down(self) -> FloatArray:  # noqa: N802 -- frames naming
+        """The pointing-down flange orientation in the base frame, (3, 3)."""
+        return np.array(self.tool_down, dtype=float)
+
+    @property
+    def tool_T_camera(self) -> FloatArray:  # noqa: N802 -- frames naming
+        """Both cameras' pose in the flange frame, (4, 4): look-down when the tool is down."""
+        world_R_tool = self.world_T_base(self.rail_centre)[:3, :3] @ self.base_R_tool_down
+        pose = np.eye(4)
+        pose[:3, :3] = world_R_tool.T @ look_down_pose((0.0, 0.0, 0.0))[:3, :3]
+        pose[:3, 3] = self.camera_offset
+        return pose
+
+    @property
+    def tool_T_tip(self) -> FloatArray:  # noqa: N802 -- frames naming
+        """The closed gripper's tip in the flange frame, (4, 4)."""
+        pose = np.eye(4)
+        pose[2, 3] = self.tip_length
+        return pose
+
+    def world_T_camera(  # noqa: N802 -- frames naming
+        self, rail_position: float, base_T_tool: npt.ArrayLike
+    ) -> FloatArray:
+        """Camera pose in the world for a rail position and a flange pose, (4, 4)."""
+        pose = self.world_T_base(rail_position) @ np.asarray(base_T_tool, dtype=float)
+        return np.asarray(pose @ self.tool_T_camera, dtype=float)
+
+    def tip_position(self, rail_position: float, base_T_tool: npt.ArrayLike) -> FloatArray:
+        """World position of the gripper tip for a rail position and a flange pose, (3,)."""
+        pose = self.world_T_base(rail_position) @ np.asarray(base_T_tool, dtype=float)
+        return np.asarray((pose @ self.tool_T_tip)[:3, 3], dtype=float)
+
+    def base_T_tool_for_camera(  # noqa: N802 -- frames naming
+        self, world_T_camera: npt.ArrayLike, rail_position: float
+    ) -> FloatArray:
+        """The flange pose that puts the cameras at `world_T_camera`, (4, 4) in the base frame."""
+        base_T_world = np.linalg.inv(self.world_T_base(rail_position))
+        target = base_T_world @ np.asarray(world_T_camera, dtype=float)
+        return np.asarray(target @ np.linalg.inv(self.tool_T_camera), dtype=float)
+
+    def base_T_tool_for_tip(  # noqa: N802 -- frames naming
+        self, tip: npt.ArrayLike, rail_position: float
+    ) -> FloatArray:
+        """The pointing-down flange pose that puts the gripper tip at world `tip`, (4, 4)."""
+        tip_in_base = np.linalg.inv(self.world_T_base(rail_position)) @ np.r_[tip, 1.0]
+        pose = np.eye(4)
+        pose[:3, :3] = self.base_R_tool_down
+        pose[:3, 3] = tip_in_base[:3] - pose[:3, :3] @ self.tool_T_tip[:3, 3]
+        return pose
+
+    def scan_pose(self, plan: PassPlan) -> ScanPose:
+        """Rail travel and flange pose of a pushbroom pass (`clutterscope.sim.PassPlan`).
+
+        The camera is held in line with the base along y and the rail carries both, so one
+        flange pose serves the whole pass.
+        """
+        y = plan.rail_positions()
+        rail_start = self.rail_position_for_base_y(float(y[0]))
+        camera = look_down_pose((plan.x, float(y[0]), plan.height))
+        return ScanPose(
+            rail_start=rail_start,
+            rail_end=self.rail_position_for_base_y(float(y[-1])),
+            base_T_tool=self.base_T_tool_for_camera(camera, rail_start),
+        )
+
+    def tof_home(self) -> tuple[float, FloatArray]:
+        """Rail position and flange pose that hold the cameras at the ToF home pose.
+
+        Returns:
+            `(rail_position, base_T_tool)`, the cameras at the simulation's
+            `DEFAULT_TOF_POSITION` (0.7 m above the table) looking straight down.
+        """
+        rail = self.rail_position_for_base_y(DEFAULT_TOF_POSITION[1])
+        return rail, self.base_T_tool_for_camera(look_down_pose(DEFAULT_TOF_POSITION), rail)
+
+
+class SimulatedCell:
+    """One simulated workcell: a pile, a clock and the five mocks wired together.
+
+    `async with cell:` enters the lamp, rail, pushbroom, ToF and arm (in that order; they leave
+    in reverse, so motion stops first) and closes the physics world on exit. The cell starts
+    with the arm at `home_joints` (cameras at the ToF home pose) and the carriage, not yet
+    homed, at the ToF home's rail position.
+
+    Args:
+        scenario: A `clutterscope.sim.list_scenarios()` name.
+        seed: Seed of the pile and of the sensor noise.
+        time_scale: Simulated seconds per wall second; 0 runs as fast as possible.
+        faults: Fault knobs per device kind ("lamp", "rail", "pushbroom", "tof", "arm").
+        geometry: The cell's transforms.
+        lamp_time_constant: Lamp warm-up time constant, s (the simulation's by default).
+
+    Raises:
+        KeyError: Unknown scenario.
+        ValueError: A `faults` key that is not a device kind, or a geometry whose ToF home
+            pose the arm cannot reach.
+    """
+
+    def __init__(
+        self,
+        scenario: str,
+        seed: int = 0,
+        *,
+        time_scale: float = 0.0,
+        faults: dict[str, FaultConfig] | None = None,
+        geometry: CellGeometry | None = None,
+        lamp_time_constant: float = LAMP_WARMUP_TIME_CONSTANT,
+    ) -> None:
+        faults = dict(faults or {})
+        unknown = sorted(set(faults) - set(_KINDS))
+        if unknown:
+            raise ValueError(f"faults for unknown device kinds {unknown}; use {list(_KINDS)}")
+        self.geometry = geometry if geometry is not None else CellGeometry()
+        self.kinematics = Ur3eKinematics()
+        home_rail, home_pose = self.geometry.tof_home()
+        home = self.kinematics.inverse(home_pose, HOME_JOINTS)
+        if not home.ok:
+            raise ValueError(f"the arm cannot reach the ToF home pose ({home.status.value})")
+        self.home_rail_position = home_rail
+        """Rail position of the ToF home pose, m."""
+        self.home_joints: FloatArray = home.q
+        """Joints of the ToF home pose (cameras 0.7 m above the table, looking down), rad."""
+        self.world = PileWorld(scenario, seed)
+        self.clock = SimClock(time_scale)
+        self.sensor = PushbroomSensor(DEFAULT_LINE_INTRINSICS)
+        self._line_rng = np.random.default_rng([seed, 2])
+        self._tof_rng = np.random.default_rng([seed, 1])
+        dark = float(self.sensor.dark.mean())
+        self.lamp = MockLamp(
+            MockLampConfig(
+                time_constant=lamp_time_constant, faults=faults.get("lamp", FaultConfig())
+            ),
+            clock=self.clock,
+        )
+        self.rail = MockRail(
+            MockRailConfig(initial_position=home_rail, faults=faults.get("rail", FaultConfig())),
+            clock=self.clock,
+        )
+        self.pushbroom = MockPushbroom(
+            MockPushbroomConfig(
+                exposure=DEFAULT_LINE_INTRINSICS.line_period,
+                wavelength_min=float(CAMERA_WAVELENGTHS[0]),
+                wavelength_max=float(CAMERA_WAVELENGTHS[-1]),
+                # The dark reference matches the sensor's dark statistics (its fixed pattern
+                # plus read noise), though not its pixel-by-pixel pattern.
+                dark_level=dark,
+                dark_noise=float(np.hypot(self.sensor.dark.std(), self.sensor.read_noise)),
+                seed=seed,
+                faults=faults.get("pushbroom", FaultConfig()),
+            ),
+            rail=self.rail,
+            clock=self.clock,
+            line_renderer=self._render_line,
+        )
+        self.tof = MockTof(
+            MockTofConfig(faults=faults.get("tof", FaultConfig())),
+            clock=self.clock,
+            frame_renderer=self._render_frame,
+        )
+        q = self.home_joints
+        self.arm = MockArm(
+            MockArmConfig(
+                initial_joints=(q[0], q[1], q[2], q[3], q[4], q[5]),
+                faults=faults.get("arm", FaultConfig()),
+            ),
+            clock=self.clock,
+            motion_observer=self._on_arm_motion,
+        )
+        self._stack: AsyncExitStack | None = None
+
+    def __repr__(self) -> str:
+        return f"SimulatedCell({self.world.scenario!r}, seed={self.world.seed}, {self.clock!r})"
+
+    async def __aenter__(self) -> Self:
+        """Connect the five devices."""
+        stack = AsyncExitStack()
+        try:
+            for device in (self.lamp, self.rail, self.pushbroom, self.tof, self.arm):
+                await stack.enter_async_context(device)
+        except BaseException:
+            await stack.aclose()
+            self.world.close()
+            raise
+        self._stack = stack
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Leave the devices (arm first) and close the physics world."""
+        stack, self._stack = self._stack, None
+        try:
+            if stack is not None:
+                await stack.__aexit__(exc_type, exc, tb)
+        finally:
+            self.world.close()
+
+    def close(self) -> None:
+        """Close the physics world of a cell that was never entered (idempotent)."""
+        self.world.close()
+
+    # -- poses ------------------------------------------------------------------------------
+
+    def world_T_camera(self) -> FloatArray:  # noqa: N802 -- frames naming
+        """Where the cameras are now, from the rail and the arm, (4, 4)."""
+        return self.geometry.world_T_camera(self.rail.position, self.arm.base_T_tool)
+
+    def joints_for(
+        self, base_T_tool: npt.ArrayLike, seed: npt.ArrayLike | None = None
+    ) -> FloatArray:
+        """IK for a flange pose, refusing what the UR3e cannot reach.
+
+        Args:
+            base_T_tool: Flange pose in the base frame, (4, 4).
+            seed: Where the search starts; the current joints by default.
+
+        Returns:
+            Joints (6,) rad.
+
+        Raises:
+            DriverCommandError: "unreachable" or "joint_limits", with the IK status.
+        """
+        start = self.arm.joints if seed is None else np.asarray(seed, dtype=float)
+        result = self.kinematics.inverse(base_T_tool, start)
+        if not result.ok:
+            raise DriverCommandError(
+                f"no IK solution for the flange at "
+                f"{np.asarray(base_T_tool)[:3, 3].round(4).tolist()} m ({result.status.value})",
+                device=self.arm.device,
+                code="joint_limits" if result.status is IkStatus.JOINT_LIMITS else "unreachable",
+            )
+        return result.q
+
+    # -- renderers ---------------------------------------------------------------------------
+
+    def _render_line(self, rail_position: float, timestamp: float) -> npt.NDArray[np.uint16]:
+        # The pushbroom calls this at the end of the exposure with its mid-exposure rail
+        # position; the arm holds still during a pass and the lamp's state half an exposure
+        # later differs by ~1e-4 of its warm-up, so both are read as they are now.
+        del timestamp
+        state = self.lamp.state
+        pose = self.geometry.world_T_camera(rail_position, self.arm.base_T_tool)
+        warm = state.warm_fraction if state.on else -1.0  # negative: lamp off, dark counts
+        return render_line(self.world, pose, self.sensor, warm_fraction=warm, rng=self._line_rng)
+
+    def _render_frame(self) -> TofFrame:
+        state = self.lamp.state
+        pose = self.world_T_camera()
+        # The simulation has no lamp-off colour model; with the lamp off the room lights stand
+        # in, at the nominal white balance.
+        warm = state.warm_fraction if state.on else 1.0
+        frame = render_tof(
+            self.world, DEFAULT_TOF_INTRINSICS, pose, warm_fraction=warm, rng=self._tof_rng
+        )
+        depth = np.where(frame.depth > 0, frame.depth, np.nan).astype(np.float32)
+        return TofFrame(
+            rgb=frame.rgb,
+            depth=depth,
+            intrinsics=frame.intrinsics,
+            world_T_camera=pose,
+            timestamp=0.0,
+        )
+
+    # -- the arm in the physics ---------------------------------------------------------------
+
+    def _on_arm_motion(self, times: FloatArray, joints: FloatArray) -> None:
+        """Drive the gripper through the physics along the part of the path below contact."""
+        world_T_base = self.geometry.world_T_base(self.rail.position)
+        tool_T_tip = self.geometry.tool_T_tip
+        contact = self.geometry.mat_top + self.geometry.contact_height
+
+        def tip(q: FloatArray) -> FloatArray:
+            return np.asarray((world_T_base @ self.kinematics.forward(q) @ tool_T_tip)[:3, 3])
+
+        tips = [tip(joints[0])]
+        stamps = [float(times[0])]
+        for k in range(1, len(times)):
+            end = tip(joints[k])
+            dq = joints[k] - joints[k - 1]
+            reach = _TIP_LEVER * float(np.abs(dq).sum())
+            n = 1
+            # A joint-space segment can dip between its ends; sample it where it might reach
+            # down to the contact height, at the tip spacing the physics wants.
+            if min(tips[-1][2], end[2]) - reach < contact:
+                n = max(1, math.ceil(reach / _TIP_STEP))
+            for i in range(1, n):
+                s = i / n
+                tips.append(tip(joints[k - 1] + s * dq))
+                stamps.append(float(times[k - 1] + s * (times[k] - times[k - 1])))
+            tips.append(end)
+            stamps.append(float(times[k]))
+        self._drive_gripper(np.array(stamps), np.array(tips), contact)
+
+    def _drive_gripper(self, times: FloatArray, tips: FloatArray, contact: float) -> None:
+        world = self.world
+        floor = self.geometry.mat_top
+        if np.any(tips[:, 2] < floor):
+            # No collision model stops the arm at the mat; the table holds the gripper up.
+            logger.warning(
+                "the gripper tip goes %.4f m below the mat; held at it", floor - tips[:, 2].min()
+            )
+            tips = tips.copy()
+            tips[:, 2] = np.maximum(tips[:, 2], floor)
+        below = tips[:, 2] < contact
+        if not below[0] and world.gripper_lowered:
+            world.retract_gripper()
+        piece: list[FloatArray] = []
+        piece_times: list[float] = []
+
+        def flush() -> None:
+            if not piece:
+                return
+            points = np.array(piece)
+            length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+            duration = piece_times[-1] - piece_times[0]
+            speed = length / duration if length > 0 and duration > 0 else 1.0
+            world.move_gripper_along(points, speed=speed)
+            piece.clear()
+            piece_times.clear()
+
+        for k in range(len(tips)):
+            if k > 0 and below[k] != below[k - 1]:
+                a, b = tips[k - 1], tips[k]
+                s = (contact - a[2]) / (b[2] - a[2])
+                crossing = a + s * (b - a)
+                at = float(times[k - 1] + s * (times[k] - times[k - 1]))
+                piece.append(crossing)
+                piece_times.append(at)
+                if not below[k]:
+                    flush()
+                    world.retract_gripper()
+            if below[k]:
+                piece.append(tips[k])
+                piece_times.append(float(times[k]))
+        flush()

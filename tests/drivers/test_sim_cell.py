@@ -1,0 +1,265 @@
+"""SimulatedCell: the five mocks on one simulated workcell, driven through the driver API."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from clutterscope.drivers import (
+    LINE_BANDS,
+    LINE_PIXELS,
+    Arm,
+    DriverCommandError,
+    FaultConfig,
+    Lamp,
+    Pushbroom,
+    PushbroomLine,
+    Rail,
+    Tof,
+)
+from clutterscope.drivers.mock import HOME_JOINTS, MockArm, MockRail, SimulatedCell
+from clutterscope.sim import (
+    CAMERA_WAVELENGTHS,
+    CameraIntrinsics,
+    default_passes,
+    look_down_pose,
+    render_tof,
+    warm_fraction_after,
+)
+from clutterscope.sim._camera import DEFAULT_TOF_POSITION
+
+LINE_STEP = 0.01 * 0.060  # 1 cm/s for 60 ms: 0.6 mm per line
+# A lamp that warms in about 2 min instead of the simulation's 23 min: the same model, fewer
+# polls of the warm-up wait.
+LAMP_TAU = 30.0
+
+
+async def sweep(cell: SimulatedCell, y_from: float, y_to: float) -> list[PushbroomLine]:
+    """Put the camera at world y = `y_from`, then sweep to `y_to` at 1 cm/s collecting lines."""
+    geometry = cell.geometry
+    if not cell.rail.homed:
+        await cell.rail.home()
+    await cell.rail.move_to(geometry.rail_position_for_base_y(y_from), 0.1)
+    lines: list[PushbroomLine] = []
+
+    async def collect() -> None:
+        async for line in cell.pushbroom.lines(timeout=5.0):
+            lines.append(line)
+
+    task = asyncio.create_task(collect())
+    await cell.rail.move_to(geometry.rail_position_for_base_y(y_to), 0.01, timeout=60.0)
+    await task
+    return lines
+
+
+async def to_scan_pose(cell: SimulatedCell, pass_index: int = 1) -> None:
+    scan = cell.geometry.scan_pose(default_passes(0)[pass_index])
+    await cell.arm.move_joints(cell.joints_for(scan.base_T_tool), 1.0)
+
+
+def signal(lines: list[PushbroomLine]) -> float:
+    """Mean counts above the sensor's dark level."""
+    counts = np.stack([line.counts for line in lines]).astype(np.float64)
+    return float(counts.mean()) - 64.0
+
+
+async def test_a_pass_streams_lines_of_the_pile_while_the_rail_sweeps_and_stops_with_it():
+    async with SimulatedCell("lemons-bags", 0, lamp_time_constant=LAMP_TAU) as cell:
+        await to_scan_pose(cell)
+        await cell.lamp.ensure_on()
+        await cell.lamp.wait_for_warm(timeout=600.0)
+        lines = await sweep(cell, 0.03, -0.006)
+        assert not cell.rail.moving
+        end = cell.rail.position
+        # A line starts only while the rail moves: nothing streams once it has stopped.
+        assert 59 <= len(lines) <= 61
+        for line in lines:
+            line.validate()
+            assert line.counts.shape == (LINE_PIXELS, LINE_BANDS)
+            assert line.counts.dtype == np.uint16
+        assert np.all(np.diff([line.seq for line in lines]) > 0)
+        positions = np.array([line.rail_position for line in lines])
+        np.testing.assert_allclose(np.diff(positions)[:-1], LINE_STEP, rtol=1e-6)
+        # The last exposure may straddle the stop, so its mid-exposure position is nearer.
+        assert 0 < positions[-1] - positions[-2] <= LINE_STEP * (1 + 1e-6)
+        assert end - LINE_STEP <= positions[-1] <= end
+        # The pile, not a flat target: lemons and bag film against the black mat make strong
+        # structure along each line (the flat mock's line varies by ~1 count).
+        band_mean = np.stack([line.counts.mean(axis=1) for line in lines])
+        assert band_mean.std(axis=1).mean() > 100.0
+        assert band_mean.max() > 4 * band_mean.min()
+        # The rail is what moves the line: successive lines differ beyond the noise.
+        assert np.abs(np.diff(band_mean, axis=0)).mean() > 5.0
+
+
+async def test_lines_just_after_switch_on_are_darker_than_after_warm_up():
+    async with SimulatedCell("lemons-bags", 0, lamp_time_constant=LAMP_TAU) as cell:
+        await to_scan_pose(cell)
+        await cell.rail.home()
+        await cell.rail.move_to(cell.geometry.rail_position_for_base_y(-0.22), 0.1)
+        await cell.lamp.ensure_on()
+        switched_on = cell.clock.now()
+        cold = await sweep(cell, -0.22, -0.235)  # over the white tile
+        elapsed = cell.clock.now() - switched_on
+        assert cell.lamp.state.warm_fraction == pytest.approx(
+            warm_fraction_after(elapsed, LAMP_TAU), 1e-3
+        )
+        await cell.lamp.wait_for_warm(timeout=600.0)
+        warm = await sweep(cell, -0.22, -0.235)
+        print(f"white tile signal: {signal(cold):.0f} counts cold, {signal(warm):.0f} warm")
+        assert signal(cold) < 0.5 * signal(warm)
+        await cell.lamp.ensure_off()
+        dark = await sweep(cell, -0.22, -0.235)
+        assert abs(signal(dark)) < 5.0
+
+
+async def test_a_tof_capture_from_home_matches_the_simulation_render():
+    async with SimulatedCell("lemons-bags", 0, lamp_time_constant=LAMP_TAU) as cell:
+        frame = await cell.tof.capture()
+        frame.validate()
+        np.testing.assert_allclose(
+            frame.world_T_camera, look_down_pose(DEFAULT_TOF_POSITION), atol=1e-9
+        )
+        # The simulation's own render through every 8th pixel (a camera with 1/8 the focal
+        # length and principal point sees exactly those rays), at 1/64 of the cost.
+        k = frame.intrinsics
+        sparse = CameraIntrinsics(
+            fx=k.fx / 8,
+            fy=k.fy / 8,
+            cx=k.cx / 8,
+            cy=k.cy / 8,
+            width=k.width // 8,
+            height=k.height // 8,
+        )
+        reference = render_tof(cell.world, sparse, look_down_pose(DEFAULT_TOF_POSITION))
+        depth = frame.depth[::8, ::8]
+        mat = reference.material_class == 1
+        assert np.median(depth[mat]) == pytest.approx(0.70 - cell.geometry.mat_top, abs=2e-3)
+        assert np.nanmedian(np.abs(depth - reference.depth)) < 3e-3
+        objects = reference.object_ids >= 2
+        assert objects.sum() > 100
+        assert np.median(depth[objects]) < np.median(depth[mat]) - 0.02
+        assert frame.rgb.shape == (k.height, k.width, 3)
+
+
+async def test_a_cartesian_push_through_lemons_bags_moves_the_pile_and_changes_exposure():
+    async with SimulatedCell("lemons-bags", 0, lamp_time_constant=LAMP_TAU) as cell:
+        world, geometry = cell.world, cell.geometry
+        before = world.poses()
+        exposed_before = world.visible_anomaly_pixels()
+        # A lemon on the near side of the pile, which the arm reaches.
+        lemon = min(
+            (o for o in world.objects if o.material == "lemon_peel"),
+            key=lambda o: abs(before[o.object_id][0][0] - 0.36),
+        )
+        x, y = before[lemon.object_id][0][:2]
+        z_push = geometry.mat_top + 0.01
+        start = np.array([x - 0.06, y, z_push])
+        end = start + [0.10, 0.0, 0.0]
+        await cell.rail.home()
+        rail = geometry.rail_position_for_base_y(float(y))
+        await cell.rail.move_to(rail, 0.1)
+        above = start + [0.0, 0.0, 0.15]
+        await cell.arm.move_joints(cell.joints_for(geometry.base_T_tool_for_tip(above, rail)), 1.0)
+        assert not world.gripper_lowered
+        await cell.arm.move_line(geometry.base_T_tool_for_tip(start, rail), 0.1)
+        assert world.gripper_lowered
+        np.testing.assert_allclose(geometry.tip_position(rail, cell.arm.base_T_tool), start)
+        await cell.arm.move_line(geometry.base_T_tool_for_tip(end, rail), 0.05)
+        await cell.arm.move_line(geometry.base_T_tool_for_tip(end + [0, 0, 0.15], rail), 0.1)
+        assert not world.gripper_lowered
+        after = world.poses()
+        exposed_after = world.visible_anomaly_pixels()
+        moved = max(np.linalg.norm(after[k][0] - before[k][0]) for k in before)
+        print(
+            f"arm push at x {start[0]:.3f} -> {end[0]:.3f} m, y {y:.3f} m: largest object move "
+            f"{moved * 1000:.1f} mm, visible anomaly pixels {exposed_before} -> {exposed_after} "
+            f"({exposed_after - exposed_before:+d})"
+        )
+        assert np.linalg.norm(after[lemon.object_id][0] - before[lemon.object_id][0]) > 0.02
+        assert exposed_after != exposed_before
+
+
+@pytest.mark.parametrize(
+    ("tip_x", "why"), [(0.75, "beyond the UR3e's reach"), (0.52, "the far edge of the pile")]
+)
+async def test_a_target_out_of_reach_is_refused_and_nothing_moves(tip_x, why):
+    async with SimulatedCell("lemons-bags", 0, lamp_time_constant=LAMP_TAU) as cell:
+        geometry = cell.geometry
+        rail = cell.rail.position
+        joints, poses, sim_time = cell.arm.joints, cell.world.poses(), cell.world.sim_time
+        target = geometry.base_T_tool_for_tip((tip_x, 0.0, geometry.mat_top + 0.01), rail)
+        with pytest.raises(DriverCommandError) as info:
+            await cell.arm.move_line(target, 0.05)
+        assert info.value.code in ("unreachable", "joint_limits"), why
+        with pytest.raises(DriverCommandError):
+            cell.joints_for(target)
+        np.testing.assert_array_equal(cell.arm.joints, joints)
+        assert not cell.arm.moving
+        assert cell.world.sim_time == sim_time
+        for k, (position, _) in cell.world.poses().items():
+            np.testing.assert_array_equal(position, poses[k][0])
+
+
+def test_the_scan_poses_of_the_three_default_passes_are_reachable():
+    cell = SimulatedCell("lemons-bags", 0)
+    try:
+        geometry, kinematics = cell.geometry, cell.kinematics
+        lower, upper = MockRail().limits
+        for plan in default_passes(0):
+            scan = geometry.scan_pose(plan)
+            result = kinematics.inverse(scan.base_T_tool, cell.home_joints)
+            assert result.ok, (plan.x, result.status)
+            flange = kinematics.forward(result.q)
+            y = plan.rail_positions()
+            for rail, y_camera in ((scan.rail_start, y[0]), (scan.rail_end, y[-1])):
+                assert lower <= rail <= upper
+                camera = geometry.world_T_camera(rail, flange)
+                wanted = look_down_pose((plan.x, y_camera, plan.height))
+                np.testing.assert_allclose(camera[:3, 3], wanted[:3, 3], atol=1e-6)
+                np.testing.assert_allclose(camera[:3, :3], wanted[:3, :3], atol=1e-6)
+    finally:
+        cell.close()
+
+
+async def test_the_arm_motion_observer_sees_the_executed_path_up_to_a_stop(clock):
+    pieces: list[tuple[np.ndarray, np.ndarray]] = []
+    async with MockArm(clock=clock, motion_observer=lambda t, q: pieces.append((t, q))) as arm:
+        target = np.array(HOME_JOINTS) + 0.5
+        move = asyncio.create_task(arm.move_joints(target, 0.5))
+        await clock.sleep(0.5)
+        await arm.stop()
+        with pytest.raises(DriverCommandError):
+            await move
+        stopped_at = arm.joints
+    assert len(pieces) > 1
+    for (t0, q0), (t1, q1) in zip(pieces, pieces[1:], strict=False):
+        assert t0[-1] == t1[0]
+        np.testing.assert_allclose(q0[-1], q1[0])
+    assert all(np.all(np.diff(t) > 0) and len(t) >= 2 for t, _ in pieces)
+    np.testing.assert_allclose(pieces[0][1][0], HOME_JOINTS)
+    np.testing.assert_allclose(pieces[-1][1][-1], stopped_at)
+    assert pieces[-1][0][-1] == pytest.approx(0.5)
+
+
+async def test_the_cell_devices_meet_their_protocols_and_take_per_device_fault_knobs():
+    with pytest.raises(ValueError, match="unknown device kinds"):
+        SimulatedCell("lemons-bags", faults={"gripper": FaultConfig()})
+    faults = {"tof": FaultConfig(fail_on_call=1)}
+    async with SimulatedCell("lemons-bags", 0, faults=faults) as cell:
+        for device, protocol in (
+            (cell.lamp, Lamp),
+            (cell.rail, Rail),
+            (cell.pushbroom, Pushbroom),
+            (cell.tof, Tof),
+            (cell.arm, Arm),
+        ):
+            assert isinstance(device, protocol)
+        np.testing.assert_allclose(cell.pushbroom.wavelengths, CAMERA_WAVELENGTHS)
+        with pytest.raises(DriverCommandError) as info:
+            await cell.tof.capture()
+        assert info.value.code == "injected_fault"
+    with pytest.raises(RuntimeError, match="closed"):
+        cell.world.poses()
