@@ -25,11 +25,12 @@ from ._protocol import (
 )
 from ._synthetic import FlatLineRenderer
 
-__all__ = ["LineRenderer", "MockPushbroom", "MockPushbroomConfig"]
+__all__ = ["DarkRenderer", "LineRenderer", "MockPushbroom", "MockPushbroomConfig"]
 
 logger = logging.getLogger(__name__)
 
 LineRenderer = Callable[[float, float], npt.NDArray[np.uint16]]
+DarkRenderer = Callable[[int], npt.NDArray[np.uint16]]
 """`(rail_position m, timestamp s) -> (640, 273) uint16` counts of the line seen there."""
 
 
@@ -72,6 +73,8 @@ class MockPushbroom(MockDevice):
         rail: The rail the camera rides on (its `position` and `moving`).
         clock: Shared simulated clock (share it with the rail); defaults to real time.
         line_renderer: Renders the counts of one line; defaults to a flat grey target.
+        dark_renderer: Renders `n` dark lines (shutter closed) as (n, 640, 273) counts;
+            defaults to Gaussian counts around `config.dark_level`.
         device: Name for errors and logs.
     """
 
@@ -84,6 +87,7 @@ class MockPushbroom(MockDevice):
         rail: RailReadback,
         clock: Clock | None = None,
         line_renderer: LineRenderer | None = None,
+        dark_renderer: DarkRenderer | None = None,
         device: str | None = None,
     ) -> None:
         self.config = config if config is not None else MockPushbroomConfig()
@@ -91,6 +95,9 @@ class MockPushbroom(MockDevice):
         self._rail = rail
         self._render: LineRenderer = (
             line_renderer if line_renderer is not None else FlatLineRenderer()
+        )
+        self._render_dark: DarkRenderer = (
+            dark_renderer if dark_renderer is not None else self._gaussian_dark
         )
         self._wavelengths = np.linspace(
             self.config.wavelength_min, self.config.wavelength_max, LINE_BANDS
@@ -181,11 +188,13 @@ class MockPushbroom(MockDevice):
                 code="timeout",
             )
         await self.clock.sleep(duration)
+        return self._faults.corrupt(call, self._render_dark(n_lines))
+
+    def _gaussian_dark(self, n_lines: int) -> npt.NDArray[np.uint16]:
         values = self._rng.normal(
             self.config.dark_level, self.config.dark_noise, (n_lines, LINE_PIXELS, LINE_BANDS)
         )
-        dark = np.clip(np.rint(values), 0, np.iinfo(np.uint16).max).astype(np.uint16)
-        return self._faults.corrupt(call, dark)
+        return np.clip(np.rint(values), 0, np.iinfo(np.uint16).max).astype(np.uint16)
 
     async def stop(self, *, success: bool = True) -> None:
         """End any stream in progress after its current line; no-op when not streaming."""

@@ -77,6 +77,9 @@ from clutterscope.sim import (
     CAMERA_WAVELENGTHS,
     DEFAULT_LINE_INTRINSICS,
     DEFAULT_TOF_INTRINSICS,
+    DEFAULT_TOF_POSITION,
+    LAMP_WARMUP_TIME_CONSTANT,
+    MAT_THICKNESS,
     PassPlan,
     PileWorld,
     PushbroomSensor,
@@ -87,10 +90,6 @@ from clutterscope.sim import (
 
 # Not re-exported by clutterscope.sim but fixed by it: the ToF home position, the mat's top
 # and the lamp's warm-up constant, which the cell must agree with.
-from clutterscope.sim._camera import DEFAULT_TOF_POSITION
-from clutterscope.sim._physics import MAT_THICKNESS
-from clutterscope.sim._spectra import LAMP_WARMUP_TIME_CONSTANT
-
 from ._clock import SimClock
 from ._errors import DriverCommandError
 from ._faults import FaultConfig
@@ -326,8 +325,6 @@ class SimulatedCell:
                 exposure=DEFAULT_LINE_INTRINSICS.line_period,
                 wavelength_min=float(CAMERA_WAVELENGTHS[0]),
                 wavelength_max=float(CAMERA_WAVELENGTHS[-1]),
-                # The dark reference matches the sensor's dark statistics (its fixed pattern
-                # plus read noise), though not its pixel-by-pixel pattern.
                 dark_level=dark,
                 dark_noise=float(np.hypot(self.sensor.dark.std(), self.sensor.read_noise)),
                 seed=seed,
@@ -336,6 +333,8 @@ class SimulatedCell:
             rail=self.rail,
             clock=self.clock,
             line_renderer=self._render_line,
+            # The sensor's own dark frames: its fixed pattern, as the raw lines carry it.
+            dark_renderer=lambda n: self.sensor.dark_lines(n, self._line_rng),
         )
         self.tof = MockTof(
             MockTofConfig(faults=faults.get("tof", FaultConfig())),

@@ -8,6 +8,7 @@ pushbroom lines from it; :func:`write_scan` writes a whole scan as the real cell
 from ._camera import (
     DEFAULT_LINE_INTRINSICS,
     DEFAULT_TOF_INTRINSICS,
+    DEFAULT_TOF_POSITION,
     CameraIntrinsics,
     LineCameraIntrinsics,
     look_down_pose,
@@ -15,6 +16,7 @@ from ._camera import (
 from ._materials import Material, earthlib_spectrum, get_material, list_materials, prospect_leaf
 from ._physics import (
     FIRST_OBJECT_ID,
+    MAT_THICKNESS,
     MISS_ID,
     TABLE_ID,
     WHITE_TILE_ID,
@@ -39,6 +41,7 @@ from ._render import (
 from ._scan import ScanResult, write_scan
 from ._spectra import (
     CAMERA_WAVELENGTHS,
+    LAMP_WARMUP_TIME_CONSTANT,
     RGB_BAND_INDICES,
     camera_throughput,
     delta_e,
@@ -55,8 +58,11 @@ __all__ = [
     "CAMERA_WAVELENGTHS",
     "DEFAULT_LINE_INTRINSICS",
     "DEFAULT_TOF_INTRINSICS",
+    "DEFAULT_TOF_POSITION",
     "FIRST_OBJECT_ID",
     "LAMP_POSITION",
+    "LAMP_WARMUP_TIME_CONSTANT",
+    "MAT_THICKNESS",
     "MAX_COUNT",
     "MISS_ID",
     "RGB_BAND_INDICES",

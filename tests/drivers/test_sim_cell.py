@@ -263,3 +263,13 @@ async def test_the_cell_devices_meet_their_protocols_and_take_per_device_fault_k
         assert info.value.code == "injected_fault"
     with pytest.raises(RuntimeError, match="closed"):
         cell.world.poses()
+
+
+async def test_the_dark_reference_carries_the_sensor_fixed_pattern():
+    async with SimulatedCell("blocks", 0) as cell:
+        dark = await cell.pushbroom.dark_reference(30)
+    assert dark.shape == (30, 640, 273) and dark.dtype == np.uint16
+    # Averaged over lines the read noise falls away and the per-pixel dark pattern remains.
+    mean = dark.mean(axis=0).ravel()
+    pattern = cell.sensor.dark.ravel()
+    assert np.corrcoef(mean, pattern)[0, 1] > 0.8
