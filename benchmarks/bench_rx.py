@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import spectral
+from _measure import run_measured
 
 from clutterscope.detectors import RXDetector, Scene
 
@@ -65,34 +65,6 @@ def float64_reference_error(cube: np.ndarray, scores: np.ndarray, sample: int = 
     reference = np.einsum("ij,jk,ik->i", centred, inverse, centred)
     ours = scores.reshape(-1)[rows]
     return float(np.max(np.abs(ours - reference)) / reference.max())
-
-
-def run_measured(command: list[str]) -> tuple[float, int, str]:
-    """Run `command`; return its wall time, peak RSS in bytes and stdout.
-
-    The peak is the child's VmHWM polled from /proc: it is reset by exec, unlike the rusage of
-    children, which would count the pages this (large) process shared with the fork.
-    """
-    started = time.perf_counter()
-    with tempfile.TemporaryFile() as out:
-        child = subprocess.Popen(command, stdout=out, stderr=subprocess.PIPE)
-        peak = 0
-        status = Path(f"/proc/{child.pid}/status")
-        while child.poll() is None:
-            try:
-                for line in status.read_text().splitlines():
-                    if line.startswith("VmHWM:"):
-                        peak = max(peak, int(line.split()[1]) * 1024)
-            except (OSError, ValueError):
-                pass
-            time.sleep(0.02)
-        seconds = time.perf_counter() - started
-        if child.returncode:
-            raise RuntimeError(
-                f"{command} failed: {child.stderr.read().decode() if child.stderr else ''}"
-            )
-        out.seek(0)
-        return seconds, peak, out.read().decode()
 
 
 def main() -> None:

@@ -13,37 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _measure import run_measured
 
 from clutterscope.sim import delta_e, get_material, list_scenarios, spectral_angle
-
-
-def run_measured(command: list[str]) -> tuple[float, int, str]:
-    """Wall time, peak RSS (VmHWM, polled) and stdout of a child process."""
-    started = time.perf_counter()
-    with tempfile.TemporaryFile() as out:
-        child = subprocess.Popen(command, stdout=out, stderr=subprocess.DEVNULL)
-        peak = 0
-        status = Path(f"/proc/{child.pid}/status")
-        while child.poll() is None:
-            try:
-                for line in status.read_text().splitlines():
-                    if line.startswith("VmHWM:"):
-                        peak = max(peak, int(line.split()[1]) * 1024)
-            except (OSError, ValueError):
-                pass
-            time.sleep(0.05)
-        seconds = time.perf_counter() - started
-        if child.returncode:
-            raise RuntimeError(f"{' '.join(command)} exited {child.returncode}")
-        out.seek(0)
-        return seconds, peak, out.read().decode()
 
 
 def main() -> None:

@@ -77,13 +77,16 @@ class AutoencoderModel:
         import torch
 
         out = np.empty(len(spectra), dtype=np.float32)
+        mean = torch.from_numpy(self.mean)
+        scale = torch.from_numpy(self.scale)
         self.network.eval()
         with torch.inference_mode():
             for start in range(0, len(spectra), _SCORE_BATCH):
-                batch = (np.asarray(spectra[start : start + _SCORE_BATCH]) - self.mean) / self.scale
-                inputs = torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32))
-                error = (self.network(inputs) - inputs).abs().mean(dim=1)
-                out[start : start + len(batch)] = error.numpy()
+                raw = np.ascontiguousarray(spectra[start : start + _SCORE_BATCH], np.float32)
+                # Standardise and compare in place: the batch is the largest array here.
+                inputs = torch.from_numpy(raw).sub(mean).div_(scale)
+                error = self.network(inputs).sub_(inputs).abs_().mean(dim=1)
+                out[start : start + len(raw)] = error.numpy()
         return out
 
     def save(self, path: str | Path) -> None:
@@ -130,12 +133,16 @@ def train_autoencoder(
     max_epochs: int = 20,
     patience: int = 5,
     validation_fraction: float = 0.2,
-    batch_size: int = 256,
+    batch_size: int | None = None,
     learning_rate: float = 2e-3,
     random_state: int = 0,
     on_epoch: Callable[[int, float, float], None] | None = None,
 ) -> tuple[AutoencoderModel, TrainingReport]:
     """Train on (N, B) spectra with MSE; keep the weights of the best validation epoch.
+
+    `batch_size` None gives about 32 batches an epoch (at least 256 spectra each): enough
+    updates per epoch on a small scene, few enough that a large sample is not dominated by
+    per-batch overhead.
 
     Deterministic for a given `random_state` on the CPU: the weights' initialisation and the
     batch order come from generators seeded with it, inside `torch.random.fork_rng` so the
@@ -154,6 +161,8 @@ def train_autoencoder(
     mean = train.mean(axis=0)
     scale = train.std(axis=0)
     scale = np.where(scale > 1e-12 * max(float(scale.max()), 1e-30), scale, 1.0).astype(np.float32)
+    if batch_size is None:
+        batch_size = max(256, len(train) // 32)
     train_t = torch.from_numpy((train - mean) / scale)
     validation_t = torch.from_numpy((validation - mean) / scale)
 

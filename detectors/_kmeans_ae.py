@@ -14,6 +14,7 @@ benchmarks/bench_kmeans_ae.py); every valid pixel is still scored.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any, Literal, Self
 
@@ -91,6 +92,7 @@ class KMeansAutoencoderDetector(BaseDetector):
         """Pre-label the scene (unless ablated) and train, or load, the autoencoder."""
         self._check_params()
         self.stages_: dict[str, npt.NDArray[Any]] = {}
+        self.timings_: dict[str, float] = {}
         model_path = Path(self.model) if self.model else None
         if self.training == "pure":
             training_mask = self._stage_one(scene)
@@ -105,6 +107,7 @@ class KMeansAutoencoderDetector(BaseDetector):
                 )
             self.training_report_: TrainingReport | None = None
             return self
+        started = time.perf_counter()
         spectra = self._training_sample(scene, training_mask)
         self.model_, self.training_report_ = train_autoencoder(
             spectra,
@@ -114,6 +117,7 @@ class KMeansAutoencoderDetector(BaseDetector):
             patience=self.patience,
             random_state=self.random_state,
         )
+        self.timings_["autoencoder"] = time.perf_counter() - started
         if model_path is not None:
             self.model_.save(model_path)
         return self
@@ -131,22 +135,29 @@ class KMeansAutoencoderDetector(BaseDetector):
         for start in range(0, height, _SCORE_ROWS):
             rows = slice(start, start + _SCORE_ROWS)
             mask = scene.valid[rows]
-            if mask.any():
+            if mask.all():  # a view of the cube's rows: no copy
+                scores[rows] = model.score(scene.cube[rows].reshape(-1, bands)).reshape(mask.shape)
+            elif mask.any():
                 scores[rows][mask] = model.score(scene.cube[rows][mask])
         return scores
 
     # -- stage one --------------------------------------------------------------------------
 
     def _stage_one(self, scene: Scene) -> npt.NDArray[np.bool_]:
+        clock = time.perf_counter()
         mnf = fit_mnf(scene, self.n_components, random_state=self.random_state)
         components = mnf.transform(scene)
+        self.timings_["mnf"], clock = time.perf_counter() - clock, time.perf_counter()
         labels = kmeans_prelabels(
             components, scene.valid, self.n_clusters, random_state=self.random_state
         )
+        self.timings_["kmeans"], clock = time.perf_counter() - clock, time.perf_counter()
         segments = superpixels(
             colour_image(scene), n_segments=self.n_superpixels, compactness=self.compactness
         )
+        self.timings_["superpixels"], clock = time.perf_counter() - clock, time.perf_counter()
         pure = pure_superpixels(labels.anomaly, scene.valid, segments, weight=self.purity_weight)
+        self.timings_["purity"] = time.perf_counter() - clock
         self.mnf_ = mnf
         self.cluster_sizes_ = labels.cluster_sizes
         self.stages_ = {

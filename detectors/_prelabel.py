@@ -56,7 +56,9 @@ class MNF:
         for start in range(0, pixels.shape[0], _CHUNK):
             block = slice(start, start + _CHUNK)
             mask = valid[block]
-            if mask.any():
+            if mask.all():
+                np.matmul(pixels[block] - mean, projection, out=out[block])
+            elif mask.any():
                 out[block][mask] = (pixels[block][mask] - mean) @ projection
         return out.reshape(height, width, -1)
 
@@ -92,7 +94,9 @@ def fit_mnf(scene: Scene, n_components: int, *, random_state: int = 0) -> MNF:
 
     height, width, bands = scene.shape
     n_components = min(n_components, bands)
-    mean, signal = pixel_statistics(scene)
+    # The leading generalised eigenvectors are insensitive to float32 rounding in the Gram
+    # matrix, which only perturbs the smallest eigenvalues: no float64 second pass needed.
+    mean, signal = pixel_statistics(scene, precision="float32")
     noise = _noise_covariance(scene, random_state)
     # A ridge keeps the problem definite where the noise vanishes in some direction (clean
     # synthetic data, clipped bands).

@@ -275,14 +275,19 @@ def _row_norms(
 
 
 def pixel_statistics(
-    scene: Scene, *, chunk_pixels: int = 16384, workers: int | None = None
+    scene: Scene,
+    *,
+    precision: Precision = "auto",
+    chunk_pixels: int = 16384,
+    workers: int | None = None,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Mean and covariance (normalised by N) of a scene's valid pixels, streamed in chunks.
 
-    The same exact, chunked estimate RX fits (float64 where the condition number needs it),
-    for other detectors that need second-order statistics of a large cube.
+    The same chunked estimate RX fits, for other detectors that need second-order statistics
+    of a large cube. "auto" redoes the Gram matrix in float64 when the covariance is badly
+    conditioned, as RX's exact scores need; "float32" is enough for the leading eigenvectors.
     """
-    estimator = RXDetector(chunk_pixels=chunk_pixels, workers=workers)
+    estimator = RXDetector(chunk_pixels=chunk_pixels, workers=workers, precision=precision)
     estimator._fit_moments(scene)
     return estimator.mean_, estimator.covariance_
 
