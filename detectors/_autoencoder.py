@@ -11,7 +11,8 @@ torch is imported inside the functions: the detectors package must import withou
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -166,7 +167,7 @@ def train_autoencoder(
     train_t = torch.from_numpy((train - mean) / scale)
     validation_t = torch.from_numpy((validation - mean) / scale)
 
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=[]), _single_thread():
         torch.manual_seed(random_state)
         network = _network(bands, hidden, latent)
         optimiser = torch.optim.Adam(network.parameters(), lr=learning_rate)
@@ -209,6 +210,24 @@ def train_autoencoder(
         n_validation=len(validation),
     )
     return AutoencoderModel(network, mean.astype(np.float32), scale, config), report
+
+
+@contextmanager
+def _single_thread() -> Iterator[None]:
+    """Run torch on one intra-op thread, then restore the setting.
+
+    The network is small (batches of hundreds of spectra through a 273 x 20 layer): a second
+    thread saves nothing per step, and when the cores are busy with other work its
+    synchronisation makes each step several times slower (measured 5 ms vs 32 ms per step).
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _network(bands: int, hidden: int, latent: int) -> torch.nn.Module:
