@@ -111,6 +111,20 @@ def _build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--json", action="store_true", help="print one JSON object")
     scan.set_defaults(handler=_cmd_sim_scan)
 
+    register = commands.add_parser(
+        "register", help="register a scan folder's passes onto its ToF frame (one scene)"
+    )
+    register.add_argument("scan_dir", type=Path, metavar="SCAN_DIR", help="scan folder")
+    register.add_argument(
+        "--out", type=Path, help="scene folder to write (default: <SCAN_DIR>/registered)"
+    )
+    register.add_argument(
+        "--mode", choices=("geometric", "homography"), default="geometric",
+        help="geometric (default, depth-aware) or homography (the paper's method)",
+    )  # fmt: skip
+    register.add_argument("--json", action="store_true", help="print one JSON object")
+    register.set_defaults(handler=_cmd_register)
+
     demo = commands.add_parser("demo", help="run the main job once and summarise it")
     demo.add_argument("--seed", type=int, default=0, help="random seed of the generated scene")
     demo.add_argument("--out", type=Path, default=Path("runs"), help="run store folder")
@@ -326,6 +340,33 @@ def _cmd_sim_scan(args: argparse.Namespace) -> int:
         share = f"{result.visible_anomaly_fraction:.1%} of the visible object area"
         print(f"  visible anomaly: {result.visible_anomaly_pixels} ToF pixels, {share}")
         print(f"  scan folder: {args.out}")
+    return EXIT_OK
+
+
+def _cmd_register(args: argparse.Namespace) -> int:
+    from ._register import register
+
+    if not args.scan_dir.is_dir():
+        raise UserError(f"{args.scan_dir}: not a scan folder (no such directory)")
+    out = args.out or args.scan_dir / "registered"
+    with _status(f"registering {args.scan_dir} ({args.mode})", enabled=not args.json):
+        result = register(args.scan_dir, out, mode=args.mode)
+    if args.json:
+        _print_json(result.to_dict())
+        return EXIT_OK
+    record = result.record
+    height, width, bands = record["shape"]
+    print(f"{record['scene']}: {height} x {width} x {bands}, mode {record['mode']}, "
+          f"{record['valid_fraction']:.1%} of the ToF frame valid")  # fmt: skip
+    for p in record["passes"]:
+        how = "features" if p.get("used_features") else f"fallback ({p.get('fallback')})"
+        print(f"  {p['file']}: {how}, {p.get('inliers')} inliers")
+    error = record.get("reprojection_error_px")
+    if error:
+        print(f"reprojection error: median {error['median']:.3f} px, p95 {error['p95']:.3f} px")
+    for warning in record["warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)
+    print(f"scene folder: {result.out_dir}")
     return EXIT_OK
 
 

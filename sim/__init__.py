@@ -38,7 +38,7 @@ from ._render import (
     render_tof,
     white_reference_lines,
 )
-from ._scan import ScanResult, write_scan
+from ._scan import PoseError, ScanResult, draw_pose_errors, write_scan
 from ._spectra import (
     CAMERA_WAVELENGTHS,
     LAMP_WARMUP_TIME_CONSTANT,
@@ -73,6 +73,7 @@ __all__ = [
     "Material",
     "PassPlan",
     "PassTruth",
+    "PoseError",
     "PileWorld",
     "PushbroomSensor",
     "ScanResult",
@@ -81,6 +82,7 @@ __all__ = [
     "camera_throughput",
     "default_passes",
     "delta_e",
+    "draw_pose_errors",
     "earthlib_spectrum",
     "get_material",
     "lamp_spectrum",

@@ -236,7 +236,8 @@ class PassPlan:
 
     The line camera looks straight down from ``height`` at cross-track position ``x``; the
     rail starts at ``y_start`` and moves towards -y at ``speed``, one line every
-    ``line_period``.
+    ``line_period``. ``yaw`` turns the camera about the vertical (its optical axis), as a
+    mount misalignment does; a plan as commanded has 0.
 
     Attributes:
         x: cross-track camera position, m.
@@ -245,6 +246,8 @@ class PassPlan:
         height: camera height above the world origin plane, m.
         speed: rail speed, m/s.
         line_period: time between lines, s.
+        yaw: camera rotation about the world vertical, rad (positive turns camera x towards
+            world +y).
     """
 
     x: float
@@ -253,6 +256,7 @@ class PassPlan:
     height: float = 0.70
     speed: float = 0.01
     line_period: float = 0.060
+    yaw: float = 0.0
 
     def rail_positions(self) -> FloatArray:
         """Camera y at each exposure, m."""
@@ -262,7 +266,11 @@ class PassPlan:
     def line_poses(self) -> FloatArray:
         """(n_lines, 4, 4) ``world_T_camera`` of each line."""
         y = self.rail_positions()
-        poses = np.tile(look_down_pose((self.x, 0.0, self.height)), (self.n_lines, 1, 1))
+        pose = look_down_pose((self.x, 0.0, self.height))
+        if self.yaw:
+            c, s = np.cos(self.yaw), np.sin(self.yaw)
+            pose[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ pose[:3, :3]
+        poses = np.tile(pose, (self.n_lines, 1, 1))
         poses[:, 1, 3] = y
         return poses
 

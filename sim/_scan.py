@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +64,69 @@ def _false_colour(
     return np.round(encoded * 255.0).astype(np.uint8)
 
 
+@dataclass(frozen=True)
+class PoseError:
+    """How far one pass's true geometry is from its nominal (commanded) plan.
+
+    A real cell knows its line poses only nominally: the rail homes to within a few mm, its
+    steps-per-mm is calibrated to a few tenths of a percent, the camera mount is turned by a
+    fraction of a degree and the arm's scan pose is off by a mm or two across the track.
+
+    Attributes:
+        rail_offset: true minus nominal rail (y) position at the first line, m.
+        speed_scale: true over nominal rail speed.
+        yaw: true camera yaw about the vertical, rad (the nominal is 0).
+        cross_track: true minus nominal camera x, m.
+    """
+
+    rail_offset: float = 0.0
+    speed_scale: float = 1.0
+    yaw: float = 0.0
+    cross_track: float = 0.0
+
+    def apply(self, plan: PassPlan) -> PassPlan:
+        """The true plan of a pass whose nominal plan is ``plan``."""
+        return replace(
+            plan,
+            x=plan.x + self.cross_track,
+            y_start=plan.y_start + self.rail_offset,
+            speed=plan.speed * self.speed_scale,
+            yaw=plan.yaw + self.yaw,
+        )
+
+
+def draw_pose_errors(n_passes: int, seed: int) -> list[PoseError]:
+    """Seeded, realistic calibration errors of ``n_passes`` passes.
+
+    The speed scale (rail calibration, 0.2-0.4 %) and most of the yaw (camera mount,
+    0.2-0.3 deg) are shared by all passes; the rail start (homing, ~3 mm rms) and the
+    cross-track offset (arm repositioning, 1-2 mm) differ per pass.
+
+    Args:
+        n_passes: number of passes.
+        seed: scan seed.
+
+    Returns:
+        One error per pass.
+    """
+    rng = np.random.default_rng(seed + 300)
+
+    def sign() -> float:
+        return float(rng.choice([-1.0, 1.0]))
+
+    speed_scale = 1.0 + sign() * rng.uniform(0.002, 0.004)
+    yaw = sign() * np.deg2rad(rng.uniform(0.2, 0.3))
+    return [
+        PoseError(
+            rail_offset=float(rng.normal(0.0, 0.003)),
+            speed_scale=speed_scale,
+            yaw=float(yaw + np.deg2rad(rng.normal(0.0, 0.03))),
+            cross_track=sign() * float(rng.uniform(0.001, 0.002)),
+        )
+        for _ in range(n_passes)
+    ]
+
+
 def _envi(path: Path, lines: int, description: str) -> tuple[Path, np.memmap[Any, Any]]:
     meta = {
         "lines": lines,
@@ -89,6 +152,7 @@ def write_scan(
     passes: list[PassPlan] | None = None,
     warm_fraction: float = 1.0,
     reference_lines: int = 100,
+    pose_errors: list[PoseError] | None = None,
 ) -> ScanResult:
     """Render and write one full scan: passes, references, ToF frame, poses and ground truth.
 
@@ -100,6 +164,13 @@ def write_scan(
     ``pass_<k>_anomaly_mask.npy``, ``pass_<k>_tof_uv.npy`` (line, column -> ToF (u, v)),
     indexed by ``truth/index.json``. Lines are written as they are rendered.
 
+    Poses are NOMINAL, as a real cell records them: ``cameras.json`` holds each pass's plan,
+    rail positions and line poses as commanded (``"poses": "nominal"``), while the passes
+    are rendered, and ``pass_<k>_tof_uv.npy`` computed, from the TRUE poses, which differ by
+    seeded calibration errors (:func:`draw_pose_errors`: rail start off by a few mm, rail
+    speed scale off by ~0.3 %, camera yaw off by ~0.25 deg, cross-track offset of 1-2 mm).
+    The true plans and the errors are in ``truth/calibration.json``, for tests only.
+
     Args:
         world: a world, or a scenario name to build one with ``seed``.
         out_dir: output folder (created).
@@ -107,6 +178,8 @@ def write_scan(
         passes: pass plans; :func:`default_passes` when None.
         warm_fraction: lamp warm-up state.
         reference_lines: lines in the dark and white references.
+        pose_errors: true-minus-nominal geometry per pass; seeded from ``seed`` by
+            :func:`draw_pose_errors` when None; ``[PoseError()] * n`` for exact poses.
 
     Returns:
         Paths and timings.
@@ -118,6 +191,10 @@ def write_scan(
     (out / "preview").mkdir(exist_ok=True)
     rng = np.random.default_rng(seed + 100)
     plans = default_passes(seed) if passes is None else passes
+    errors = draw_pose_errors(len(plans), seed) if pose_errors is None else pose_errors
+    if len(errors) != len(plans):
+        raise ValueError(f"{len(errors)} pose errors for {len(plans)} passes")
+    true_plans = [e.apply(p) for e, p in zip(errors, plans, strict=True)]
     sensor = PushbroomSensor()
     seconds: dict[str, float] = {}
     try:
@@ -167,7 +244,7 @@ def write_scan(
             line = 0
             for counts, truth in render_pass(
                 w,
-                plan,
+                true_plans[k],
                 sensor,
                 warm_fraction=warm_fraction,
                 rng=rng,
@@ -198,6 +275,19 @@ def write_scan(
             seconds[f"pass_{k}"] = time.perf_counter() - t0
 
         (out / "truth" / "index.json").write_text(json.dumps(index, indent=1))
+        calibration = {
+            "note": "true pass geometry; cameras.json holds the nominal one",
+            "passes": [
+                {
+                    "pass": k,
+                    "error": asdict(e),
+                    "plan": asdict(t),
+                    "rail_positions": t.rail_positions().tolist(),
+                }
+                for k, (e, t) in enumerate(zip(errors, true_plans, strict=True))
+            ],
+        }
+        (out / "truth" / "calibration.json").write_text(json.dumps(calibration, indent=1))
         cameras = {
             "tof": {
                 "intrinsics": asdict(DEFAULT_TOF_INTRINSICS),
@@ -206,6 +296,7 @@ def write_scan(
             "pushbroom": {
                 "intrinsics": asdict(sensor.intrinsics),
                 "wavelength_nm": CAMERA_WAVELENGTHS.tolist(),
+                "poses": "nominal",
                 "passes": pass_meta,
             },
             "scenario": w.scenario,

@@ -1,0 +1,445 @@
+"""Reading a scan folder: raw pushbroom passes, references, the ToF frame and camera metadata.
+
+The scan folder is the interface between the cell (or its simulation) and perception, so this
+module parses it without importing either: ``pass_<k>.hdr/.bil`` raw BIL passes,
+``dark.hdr`` and ``white.hdr`` references, ``tof_rgb.png``, ``tof_depth.npy`` (m, 0 = no
+return), ``cameras.json`` (ToF intrinsics and pose, line-camera intrinsics, wavelengths and
+per pass its nominal plan, rail positions and line poses) and, when the scan is simulated,
+ground truth under ``truth/``. Every failure is a `ScanFormatError` naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from clutterscope.detectors import CameraIntrinsics
+
+from ._errors import ScanFormatError
+
+__all__ = ["EnviRaw", "LineCamera", "PassInfo", "ScanFolder", "ScanTruth", "open_envi", "open_scan"]
+
+logger = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+_PASS_RE = re.compile(r"^pass_(\d+)\.hdr$")
+
+
+@dataclass(frozen=True)
+class LineCamera:
+    """Pushbroom line-camera intrinsics: perspective across the line, one row along it.
+
+    Attributes:
+        focal_length: Cross-track focal length, px.
+        cx: Principal point along the line, px.
+        width: Pixels per line.
+        bands: Spectral bands.
+        line_period: Time between lines, s.
+    """
+
+    focal_length: float
+    cx: float
+    width: int
+    bands: int
+    line_period: float
+
+
+@dataclass(frozen=True, eq=False)
+class EnviRaw:
+    """A raw BIL ENVI file opened for windowed, memory-mapped reading.
+
+    Attributes:
+        header: The ``.hdr`` path.
+        data_file: The data file.
+        lines: Lines (rows).
+        samples: Pixels per line.
+        bands: Bands.
+        dtype: On-disk sample type (byte order included).
+        offset: Header offset of the data, bytes.
+        wavelengths: (bands,) band centres in nm, or None when the header has none.
+    """
+
+    header: Path
+    data_file: Path
+    lines: int
+    samples: int
+    bands: int
+    dtype: np.dtype[Any]
+    offset: int
+    wavelengths: FloatArray | None
+
+    @property
+    def line_bytes(self) -> int:
+        """Bytes of one line (all bands, all samples)."""
+        return self.bands * self.samples * self.dtype.itemsize
+
+    def window(self, start: int, stop: int) -> np.memmap[Any, np.dtype[Any]]:
+        """A read-only memory map of lines ``start:stop``, (n, bands, samples).
+
+        Only the window is mapped, so its pages leave the process when the map is dropped:
+        a pass is never resident as a whole.
+        """
+        start = max(0, start)
+        stop = min(self.lines, stop)
+        if stop <= start:
+            raise ValueError(f"empty window {start}:{stop} of {self.header}")
+        return np.memmap(
+            self.data_file,
+            dtype=self.dtype,
+            mode="r",
+            offset=self.offset + start * self.line_bytes,
+            shape=(stop - start, self.bands, self.samples),
+        )
+
+    def bands_of_all_lines(self, bands: list[int], block: int = 512) -> npt.NDArray[np.float32]:
+        """(lines, samples, len(bands)) float32 raw counts of a few bands, read in windows."""
+        out = np.empty((self.lines, self.samples, len(bands)), dtype=np.float32)
+        for start in range(0, self.lines, block):
+            win = self.window(start, start + block)
+            out[start : start + len(win)] = win[:, bands, :].transpose(0, 2, 1)
+            del win
+        return out
+
+    def mean_line(self) -> npt.NDArray[np.float64]:
+        """(samples, bands) mean over all lines, float64 (for references)."""
+        total = np.zeros((self.bands, self.samples))
+        for start in range(0, self.lines, 256):
+            win = self.window(start, start + 256)
+            total += np.asarray(win, dtype=np.float64).sum(axis=0)
+            del win
+        mean: npt.NDArray[np.float64] = (total / self.lines).T
+        return mean
+
+
+@dataclass(frozen=True, eq=False)
+class PassInfo:
+    """One raw pass with its nominal geometry.
+
+    Attributes:
+        index: Pass number k of ``pass_<k>``.
+        raw: The raw data.
+        world_R_camera: (3, 3) nominal camera orientation (shared by all lines).
+        centres: (lines, 3) nominal camera centre of every line, m.
+    """
+
+    index: int
+    raw: EnviRaw
+    world_R_camera: FloatArray  # noqa: N815 (frame-named transform, STYLE.md)
+    centres: FloatArray
+
+    @property
+    def name(self) -> str:
+        """``pass_<k>``."""
+        return f"pass_{self.index}"
+
+
+@dataclass(frozen=True, eq=False)
+class ScanTruth:
+    """Ground truth of a simulated scan (only tests and the error report read it).
+
+    Attributes:
+        tof_uv: Per pass, (lines, samples, 2) ToF pixel each pass pixel's surface projects to.
+        anomaly_mask: (H, W) bool ToF anomaly mask, or None.
+        object_ids: (H, W) int ToF object ids, or None.
+    """
+
+    tof_uv: list[npt.NDArray[np.float32]]
+    anomaly_mask: npt.NDArray[np.bool_] | None
+    object_ids: npt.NDArray[np.int32] | None
+
+
+@dataclass(frozen=True, eq=False)
+class ScanFolder:
+    """A scan folder, opened.
+
+    Attributes:
+        path: The folder.
+        passes: Raw passes in pass order.
+        dark: Dark reference.
+        white: White reference.
+        wavelengths: (bands,) nm.
+        line_camera: Pushbroom intrinsics.
+        tof_intrinsics: ToF pinhole intrinsics.
+        world_T_tof: (4, 4) ToF pose.
+        tof_rgb: (H, W, 3) uint8 RGB.
+        tof_depth: (H, W) float32 depth, m, 0 where the ToF has no return.
+        name: A label (scenario and seed when known).
+        metadata: The parsed ``cameras.json``.
+    """
+
+    path: Path
+    passes: list[PassInfo]
+    dark: EnviRaw
+    white: EnviRaw
+    wavelengths: FloatArray
+    line_camera: LineCamera
+    tof_intrinsics: CameraIntrinsics
+    world_T_tof: FloatArray  # noqa: N815 (frame-named transform, STYLE.md)
+    tof_rgb: npt.NDArray[np.uint8]
+    tof_depth: npt.NDArray[np.float32]
+    name: str
+    metadata: dict[str, Any]
+
+    def load_truth(self) -> ScanTruth | None:
+        """The ground truth under ``truth/``, or None when the scan has none."""
+        return _load_truth(self.path / "truth", self)
+
+
+def open_envi(header: str | os.PathLike[str]) -> EnviRaw:
+    """Open a raw BIL ENVI file for windowed reading.
+
+    Raises:
+        ScanFormatError: If the header is missing or malformed, the data file is missing or
+            shorter than the header promises, or the interleave is not BIL.
+    """
+    import spectral.io.envi as envi
+
+    header = Path(header)
+    if not header.is_file():
+        raise ScanFormatError(header, "no such file")
+    try:
+        image = envi.open(str(header))
+    except Exception as exc:  # spectral raises its own types and bare exceptions
+        raise ScanFormatError(header, f"unreadable ENVI header or data file ({exc})") from exc
+    interleave = str(image.metadata.get("interleave", "bsq")).lower()
+    if interleave != "bil":
+        raise ScanFormatError(header, f"raw passes must be BIL, this one is {interleave!r}")
+    data_file = Path(image.filename)
+    dtype = np.dtype(image.dtype)
+    raw = EnviRaw(
+        header=header,
+        data_file=data_file,
+        lines=int(image.nrows),
+        samples=int(image.ncols),
+        bands=int(image.nbands),
+        dtype=dtype,
+        offset=int(image.offset),
+        wavelengths=None,
+    )
+    expected = raw.offset + raw.lines * raw.line_bytes
+    actual = data_file.stat().st_size
+    if actual < expected:
+        raise ScanFormatError(
+            data_file, f"truncated: the header promises {expected} bytes, the file has {actual}"
+        )
+    wavelengths = None
+    if "wavelength" in image.metadata:
+        try:
+            wavelengths = np.asarray([float(w) for w in image.metadata["wavelength"]])
+        except ValueError as exc:
+            raise ScanFormatError(header, f"non-numeric wavelength list ({exc})") from exc
+        if len(wavelengths) != raw.bands:
+            raise ScanFormatError(header, f"{len(wavelengths)} wavelengths for {raw.bands} bands")
+    return replace(raw, wavelengths=wavelengths)
+
+
+def open_scan(scan_dir: str | os.PathLike[str]) -> ScanFolder:
+    """Open a scan folder as ``clutterscope sim scan`` or the run store writes it.
+
+    Args:
+        scan_dir: The folder.
+
+    Returns:
+        The opened scan; passes stay on disk, memory-mapped window by window.
+
+    Raises:
+        ScanFormatError: Naming the file, if anything is missing, unreadable or inconsistent:
+            no passes, missing references, passes whose sample or band count differs from
+            the others or from the references, non-finite depth...
+    """
+    folder = Path(scan_dir)
+    if not folder.is_dir():
+        raise ScanFormatError(folder, "not a scan folder (no such directory)")
+    cameras_path = folder / "cameras.json"
+    meta = _read_json(cameras_path)
+    try:
+        tof = meta["tof"]
+        tof_intrinsics = CameraIntrinsics.from_dict(tof["intrinsics"])
+        world_T_tof = np.asarray(tof["world_T_camera"], dtype=np.float64).reshape(4, 4)
+        pb = meta["pushbroom"]
+        li = pb["intrinsics"]
+        line_camera = LineCamera(
+            focal_length=float(li["focal_length"]),
+            cx=float(li["cx"]),
+            width=int(li["width"]),
+            bands=int(li["bands"]),
+            line_period=float(li["line_period"]),
+        )
+        pass_meta: list[dict[str, Any]] = list(pb["passes"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ScanFormatError(cameras_path, f"malformed camera metadata ({exc!r})") from exc
+
+    headers = sorted(
+        (int(m.group(1)), p) for p in folder.iterdir() if (m := _PASS_RE.match(p.name)) is not None
+    )
+    if not headers:
+        raise ScanFormatError(folder, "no raw passes (pass_<k>.hdr) in the scan folder")
+    if len(headers) != len(pass_meta):
+        raise ScanFormatError(
+            cameras_path, f"describes {len(pass_meta)} passes, the folder has {len(headers)}"
+        )
+    dark = open_envi(folder / "dark.hdr")
+    white = open_envi(folder / "white.hdr")
+    passes: list[PassInfo] = []
+    for (k, header), info in zip(headers, pass_meta, strict=True):
+        raw = open_envi(header)
+        for ref in (dark, white):
+            if (raw.samples, raw.bands) != (ref.samples, ref.bands):
+                raise ScanFormatError(
+                    header,
+                    f"{raw.samples} samples x {raw.bands} bands, but {ref.header.name} has "
+                    f"{ref.samples} x {ref.bands}",
+                )
+        if raw.samples != line_camera.width:
+            raise ScanFormatError(
+                header, f"{raw.samples} samples, cameras.json says {line_camera.width}"
+            )
+        passes.append(_pass_info(k, raw, info, cameras_path))
+    band_counts = {p.raw.bands for p in passes}
+    if len(band_counts) > 1:
+        raise ScanFormatError(passes[-1].raw.header, f"passes differ in band count: {band_counts}")
+    wavelengths = _wavelengths(meta, passes, cameras_path)
+    tof_rgb = _read_rgb(folder / "tof_rgb.png")
+    tof_depth = _read_depth(folder / "tof_depth.npy", tof_rgb.shape[:2])
+    if tof_rgb.shape[:2] != (tof_intrinsics.height, tof_intrinsics.width):
+        raise ScanFormatError(
+            folder / "tof_rgb.png",
+            f"{tof_rgb.shape[1]} x {tof_rgb.shape[0]} px, the intrinsics say "
+            f"{tof_intrinsics.width} x {tof_intrinsics.height}",
+        )
+    name = folder.name
+    if "scenario" in meta:
+        name = f"{meta['scenario']}-seed{meta.get('seed', '?')}"
+    return ScanFolder(
+        path=folder,
+        passes=passes,
+        dark=dark,
+        white=white,
+        wavelengths=wavelengths,
+        line_camera=line_camera,
+        tof_intrinsics=tof_intrinsics,
+        world_T_tof=world_T_tof,
+        tof_rgb=tof_rgb,
+        tof_depth=tof_depth,
+        name=name,
+        metadata=meta,
+    )
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ScanFormatError(path, "no such file")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ScanFormatError(path, f"unreadable JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ScanFormatError(path, "expected a JSON object")
+    return data
+
+
+def _pass_info(k: int, raw: EnviRaw, info: dict[str, Any], cameras_path: Path) -> PassInfo:
+    try:
+        poses = np.asarray(info["world_T_camera"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ScanFormatError(cameras_path, f"pass {k}: no usable line poses ({exc!r})") from exc
+    if poses.shape != (raw.lines, 4, 4):
+        raise ScanFormatError(
+            cameras_path,
+            f"pass {k}: {poses.shape[0] if poses.ndim else 0} line poses for the "
+            f"{raw.lines} lines of {raw.header.name}",
+        )
+    if not np.isfinite(poses).all():
+        raise ScanFormatError(cameras_path, f"pass {k}: non-finite line poses")
+    if raw.lines < 2:
+        raise ScanFormatError(raw.header, "a pass needs at least two lines")
+    return PassInfo(index=k, raw=raw, world_R_camera=poses[0, :3, :3], centres=poses[:, :3, 3])
+
+
+def _wavelengths(meta: dict[str, Any], passes: list[PassInfo], cameras_path: Path) -> FloatArray:
+    listed = meta.get("pushbroom", {}).get("wavelength_nm")
+    wavelengths = passes[0].raw.wavelengths
+    if wavelengths is None and listed is not None:
+        wavelengths = np.asarray(listed, dtype=np.float64)
+    if wavelengths is None:
+        raise ScanFormatError(passes[0].raw.header, "no wavelengths in the header or cameras.json")
+    if len(wavelengths) != passes[0].raw.bands or not np.all(np.diff(wavelengths) > 0):
+        raise ScanFormatError(cameras_path, "wavelengths are not increasing, one per band")
+    for p in passes[1:]:
+        if p.raw.wavelengths is not None and not np.allclose(p.raw.wavelengths, wavelengths):
+            raise ScanFormatError(p.raw.header, "wavelengths differ from pass_0's")
+    return wavelengths
+
+
+def _read_rgb(path: Path) -> npt.NDArray[np.uint8]:
+    import cv2
+
+    if not path.is_file():
+        raise ScanFormatError(path, "no such file")
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ScanFormatError(path, "unreadable image")
+    return np.ascontiguousarray(image[:, :, ::-1])
+
+
+def _read_depth(path: Path, shape: tuple[int, ...]) -> npt.NDArray[np.float32]:
+    if not path.is_file():
+        raise ScanFormatError(path, "no such file")
+    try:
+        depth = np.load(path, allow_pickle=False)
+    except Exception as exc:  # ValueError for truncation, OSError, UnpicklingError...
+        raise ScanFormatError(path, f"unreadable .npy file ({exc})") from exc
+    if depth.shape != tuple(shape):
+        raise ScanFormatError(path, f"depth shape {depth.shape}, the RGB image is {shape}")
+    depth = np.asarray(depth, dtype=np.float32)
+    bad = ~np.isfinite(depth)
+    if bad.all():
+        raise ScanFormatError(path, "depth has no finite value")
+    if bad.any():
+        # A documented fallback: NaN or inf depth is treated as "no return" (0), like the
+        # ToF's own dropouts; those pixels end up outside `valid`.
+        logger.warning("%s: %d non-finite depth values treated as no return", path, bad.sum())
+        depth = np.where(bad, np.float32(0.0), depth)
+    return depth
+
+
+def _load_truth(truth_dir: Path, scan: ScanFolder) -> ScanTruth | None:
+    index_path = truth_dir / "index.json"
+    if not index_path.is_file():
+        return None
+    index = _read_json(index_path)
+    tof_uv = []
+    try:
+        entries = {int(e["pass"]): e for e in index["passes"]}
+        for p in scan.passes:
+            path = truth_dir / entries[p.index]["tof_uv"]
+            uv = np.load(path, mmap_mode="r", allow_pickle=False)
+            if uv.shape != (p.raw.lines, p.raw.samples, 2):
+                raise ScanFormatError(path, f"shape {uv.shape} does not fit {p.raw.header.name}")
+            tof_uv.append(np.asarray(uv, dtype=np.float32))
+    except (KeyError, TypeError, ValueError, OSError) as exc:
+        if isinstance(exc, ScanFormatError):
+            raise
+        raise ScanFormatError(index_path, f"unusable ground truth ({exc!r})") from exc
+    mask = None
+    mask_path = truth_dir / "tof_anomaly_mask.png"
+    if mask_path.is_file():
+        import cv2
+
+        image = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
+        if image is not None:
+            mask = image > 127
+    ids = None
+    ids_path = truth_dir / "tof_object_ids.npy"
+    if ids_path.is_file():
+        ids = np.asarray(np.load(ids_path, allow_pickle=False), dtype=np.int32)
+    return ScanTruth(tof_uv=tof_uv, anomaly_mask=mask, object_ids=ids)
