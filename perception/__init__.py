@@ -11,7 +11,7 @@ every band onto the ToF frame::
 
 from ._calibration import SATURATION_COUNT, Calibration, calibrate
 from ._errors import PerceptionError, RegistrationError, RegistrationWarning, ScanFormatError
-from ._features import HomographyFit, Matches, fit_homography, sift_matches
+from ._features import HomographyFit, Matches, fiducial_matches, fit_homography, sift_matches
 from ._geometry import (
     CorrectionFit,
     PoseCorrection,
@@ -73,6 +73,7 @@ __all__ = [
     "reprojection_statistics",
     "rgb_band_indices",
     "select_passes",
+    "fiducial_matches",
     "sift_matches",
     "to_grey",
     "to_uint8",

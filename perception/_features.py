@@ -106,6 +106,43 @@ def sift_matches(
     return Matches(a, b, len(kp1), len(kp2))
 
 
+def fiducial_matches(
+    src: npt.NDArray[np.uint8],
+    dst: npt.NDArray[np.uint8],
+    *,
+    dictionary: int = cv2.aruco.DICT_APRILTAG_36h11,
+) -> Matches:
+    """Corners of the fiducial markers (AprilTag by default) seen in both images, paired by id.
+
+    OpenCV's ArUco detector with an AprilTag dictionary; each marker found in both images
+    gives four exact correspondences, which no texture-poor scene (uniform leaves) lacks.
+    A marker id seen more than once in either image is ambiguous and skipped.
+    """
+    detector = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(dictionary), cv2.aruco.DetectorParameters()
+    )
+    found: list[dict[int, npt.NDArray[np.float32]]] = []
+    counts: list[int] = []
+    for image in (src, dst):
+        corners, ids, _ = detector.detectMarkers(image)
+        flat = [] if ids is None else [int(i) for i in ids.ravel()]
+        counts.append(len(flat))
+        found.append(
+            {
+                i: np.asarray(c, np.float32).reshape(4, 2)
+                for i, c in zip(flat, corners, strict=True)
+                if flat.count(i) == 1
+            }  # fmt: skip
+        )
+    shared = sorted(set(found[0]) & set(found[1]))
+    if not shared:
+        empty = np.zeros((0, 2), dtype=np.float32)
+        return Matches(empty, empty, counts[0], counts[1])
+    a = np.concatenate([found[0][i] for i in shared])
+    b = np.concatenate([found[1][i] for i in shared])
+    return Matches(a, b, counts[0], counts[1])
+
+
 def _distance(a: tuple[float, float], b: tuple[float, float]) -> float:
     return float(np.hypot(a[0] - b[0], a[1] - b[1]))
 

@@ -40,7 +40,7 @@ from clutterscope.detectors import Scene
 
 from ._calibration import SATURATION_COUNT, Calibration
 from ._errors import RegistrationError, RegistrationWarning
-from ._features import sift_matches
+from ._features import Matches, fiducial_matches, sift_matches
 from ._geometry import PoseCorrection, PushbroomModel, fit_correction, tof_world_points
 from ._mosaic import build_mosaic, register_mosaic
 from ._preprocess import Enhancement, band_rgb, enhance, to_grey, to_uint8
@@ -396,6 +396,15 @@ def _correspondences(
         contrast_threshold=0.01,
         max_shift=gate,
     )
+    # Fiducial markers, where the scene has them, add exact corner pairs to the texture's.
+    markers = fiducial_matches(image, tof)
+    if len(markers):
+        matches = Matches(
+            np.concatenate([matches.src, markers.src]),
+            np.concatenate([matches.dst, markers.dst]),
+            matches.n_src_keypoints + 4 * markers.n_src_keypoints,
+            matches.n_dst_keypoints + 4 * markers.n_dst_keypoints,
+        )
     if len(matches) == 0:
         return *empty, matches.n_src_keypoints
     offset = np.array([x0, y0], dtype=np.float32)

@@ -53,3 +53,31 @@ def test_mosaic_joins_overlapping_strips_with_the_canvas_translation() -> None:
         q = cv2.perspectiveTransform(np.array([[[10.0, 10.0]]]), mosaic.transforms[0])[0, 0]
         assert abs((p[0] - q[0]) - offset) < 0.5 and abs(p[1] - q[1]) < 0.5
     assert mosaic.canvas.shape[1] >= 695
+
+
+def _tag_board(size: tuple[int, int], tags: dict[int, tuple[int, int]]) -> np.ndarray:
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    board = np.full(size, 200, dtype=np.uint8)
+    for tag, (x, y) in tags.items():
+        marker = cv2.aruco.generateImageMarker(dictionary, tag, 60)
+        board[y - 10 : y + 70, x - 10 : x + 70] = 255  # white quiet zone
+        board[y : y + 60, x : x + 60] = marker
+    return board
+
+
+def test_fiducial_corners_pair_up_by_marker_id_across_a_shift():
+    from clutterscope.perception import fiducial_matches
+
+    board = _tag_board((300, 400), {3: (40, 40), 7: (250, 160)})
+    shifted = np.asarray(cv2.warpAffine(board, np.float32([[1, 0, 6.5], [0, 1, -4.0]]),
+                                        (400, 300), borderValue=200))  # fmt: skip
+    matches = fiducial_matches(board, shifted)
+    assert len(matches) == 8  # four corners of each of the two markers
+    np.testing.assert_allclose(matches.dst - matches.src, [[6.5, -4.0]] * 8, atol=0.5)
+
+
+def test_no_fiducials_give_no_matches():
+    from clutterscope.perception import fiducial_matches
+
+    plain = np.full((100, 100), 128, dtype=np.uint8)
+    assert len(fiducial_matches(plain, plain)) == 0
