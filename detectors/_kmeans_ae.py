@@ -6,10 +6,13 @@ reconstruction error (`_autoencoder`). With `training="all"` stage one is skippe
 autoencoder sees every valid pixel: the ablation of section 8.4.
 
 Subsampling: neither k-means nor the autoencoder needs every pure pixel of a 3-megapixel
-frame. The autoencoder trains on at most `max_train_pixels` pure pixels drawn uniformly (32,768
-by default: ~20,000 weights, over a hundred spectra per weight, and on the benchmark and
-simulated scenes larger samples changed no AUC in the third decimal, see
-benchmarks/bench_kmeans_ae.py); every valid pixel is still scored.
+frame. k-means is fitted on 100,000 pixels (`_prelabel`); the autoencoder trains on at most
+`max_train_pixels` pure pixels drawn uniformly, 131,072 by default. Measured on the
+paper-scale scene of benchmarks/bench_kmeans_ae.py (--subsample), AUC of ROC was 0.9510,
+0.9522, 0.9558 and 0.9598 for 4,096, 16,384, 32,768 and 131,072 training pixels, with
+training taking 0.4, 1.1, 2.1 and 6.7 s: the gain flattens but is still there, and 131,072
+keeps the whole detector well inside its 60 s budget (about 29 s). Every valid pixel is
+still scored.
 """
 
 from __future__ import annotations
@@ -70,7 +73,7 @@ class KMeansAutoencoderDetector(BaseDetector):
         hidden: int = 0,
         max_epochs: int = 20,
         patience: int = 5,
-        max_train_pixels: int = 32768,
+        max_train_pixels: int = 131072,
         model: str | None = None,
         random_state: int = 0,
     ) -> None:
