@@ -7,12 +7,14 @@ autoencoder sees every valid pixel: the ablation of section 8.4.
 
 Subsampling: neither k-means nor the autoencoder needs every pure pixel of a 3-megapixel
 frame. k-means is fitted on 100,000 pixels (`_prelabel`); the autoencoder trains on at most
-`max_train_pixels` pure pixels drawn uniformly, 131,072 by default. Measured on the
+`max_train_pixels` pure pixels drawn uniformly, 32,768 by default. Measured on the
 paper-scale scene of benchmarks/bench_kmeans_ae.py (--subsample), AUC of ROC was 0.9510,
-0.9522, 0.9558 and 0.9598 for 4,096, 16,384, 32,768 and 131,072 training pixels, with
-training taking 0.4, 1.1, 2.1 and 6.7 s: the gain flattens but is still there, and 131,072
-keeps the whole detector well inside its 60 s budget (about 29 s). Every valid pixel is
-still scored.
+0.9522, 0.9558 and 0.9598 for 4,096, 16,384, 32,768 and 131,072 training pixels (training
+0.4, 1.1, 2.1 and 6.7 s). On the registered scenes of the simulated cell, though, a larger
+sample carries more of the anomalies stage one missed into training: lemons-bags seed 0
+scored 0.9926 at 32,768 and 0.9787 at 131,072 (benchmarks/bench_cell_detection.py). 32,768
+is where the paper-scale gain has mostly flattened and the cell is not yet hurt. Every valid
+pixel is still scored.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ class KMeansAutoencoderDetector(BaseDetector):
         hidden: int = 0,
         max_epochs: int = 20,
         patience: int = 5,
-        max_train_pixels: int = 131072,
+        max_train_pixels: int = 32768,
         model: str | None = None,
         random_state: int = 0,
     ) -> None:
