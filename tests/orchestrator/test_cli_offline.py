@@ -179,3 +179,17 @@ def test_sim_scan_of_an_unknown_scenario_is_one_line_and_writes_nothing(tmp_path
     assert status == 2
     assert capsys.readouterr().err.count("\n") == 1
     assert not (tmp_path / "scan").exists()
+
+
+def test_staged_output_replaces_what_an_earlier_run_wrote(tmp_path):
+    from clutterscope.orchestrator._offline import staged_output
+
+    out = tmp_path / "out"
+    for run in ("first", "second"):
+        with staged_output(out) as stage:
+            (stage / "truth").mkdir()
+            (stage / "truth" / f"{run}.txt").write_text(run)
+            (stage / "result.json").write_text(run)
+    assert sorted(p.name for p in (out / "truth").iterdir()) == ["second.txt"]
+    assert (out / "result.json").read_text() == "second"
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no staging folder left behind
