@@ -1,1 +1,29 @@
-"""clutterscope.planners."""
+"""clutterscope.planners: push planning for the workcell (paper.md section 6).
+
+Pure and deterministic: a frozen `CellModel` (the injected UR3e kinematics, the rail, limits and
+state), the scene and the targets in; `PushPlan`s with a status, and a sampled trajectory when
+planned, out. `check_plan` independently checks a plan against a `SafetyEnvelope`.
+"""
+
+from ._kinematics import ArmKinematics, CellModel, IkSolution, dh_frames
+from ._radial import PlanStatus, PushPlan, RadialPushPlanner, height_map, swept_volumes
+from ._safety import SafetyEnvelope, SafetyVerdict, check_plan
+from ._trajectory import LINE_STEP, Segment, Trajectory
+
+__all__ = [
+    "LINE_STEP",
+    "ArmKinematics",
+    "CellModel",
+    "IkSolution",
+    "PlanStatus",
+    "PushPlan",
+    "RadialPushPlanner",
+    "SafetyEnvelope",
+    "SafetyVerdict",
+    "Segment",
+    "Trajectory",
+    "check_plan",
+    "dh_frames",
+    "height_map",
+    "swept_volumes",
+]

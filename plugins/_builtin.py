@@ -14,6 +14,14 @@ def clutterscope_detectors() -> list[type]:
 
 
 @hookimpl
+def clutterscope_planners() -> list[type]:
+    """The built-in planners."""
+    from clutterscope.planners import RadialPushPlanner
+
+    return [RadialPushPlanner]
+
+
+@hookimpl
 def clutterscope_drivers() -> list[type]:
     """The mock drivers of the simulated cell."""
     from clutterscope.drivers.mock import MOCK_DRIVERS

@@ -345,7 +345,7 @@ def test_unknown_name_raises_and_lists_what_is_available(plugin_site):
         UnknownPluginError, match=r"unknown detector 'nope'; available: good, kmeans-ae, rx"
     ):
         registry.detector("nope")
-    with pytest.raises(UnknownPluginError, match="available: none"):
+    with pytest.raises(UnknownPluginError, match="unknown planner 'nope'; available: radial-push"):
         registry.planner("nope")
     with pytest.raises(LookupError):  # the whole family is a LookupError, as KeyError is
         registry.get("driver", "arm/nope")

@@ -1,0 +1,129 @@
+"""Push-planning speed: three targets on a synthetic look-down scene, IK and trajectories in.
+
+Builds the simulated cell (`clutterscope.drivers.CellGeometry`, the UR3e on its rail) as a
+planner `CellModel`, a 320 x 240 depth image seen from 0.7 m with three piles of clutter, each
+with one clear channel, and plans the three pushes with `RadialPushPlanner` (candidate volumes,
+open-space search, back-projection, waypoint IK, ruckig approach / retract / return, 1 mm
+straight descent and push, and the safety check). Prints the time per target, best and median
+of --repeat, and the ratio to the paper's ~7 s per target (the issue's bar: three targets in
+under 150 ms).
+
+Run: .venv/bin/python benchmarks/bench_planner.py [--repeat 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+
+from clutterscope.detectors import CameraIntrinsics, Scene, Target
+from clutterscope.drivers import Ur3eKinematics
+from clutterscope.drivers._mock_arm import HOME_JOINTS
+from clutterscope.drivers._sim_cell import CellGeometry
+from clutterscope.drivers._ur3e import RAIL_TRAVEL
+from clutterscope.planners import CellModel, RadialPushPlanner
+
+PAPER_SECONDS_PER_TARGET = 7.0
+BAR_SECONDS = 0.150
+CAMERA_HEIGHT, FOCAL, ROWS, COLS = 0.70, 400.0, 240, 320
+GSD = CAMERA_HEIGHT / FOCAL
+
+
+def cell_model() -> CellModel:
+    geometry = CellGeometry()
+    kinematics = Ur3eKinematics()
+    home_rail, home_pose = geometry.tof_home()
+    home = kinematics.inverse(home_pose, HOME_JOINTS)
+    assert home.ok
+    return CellModel(
+        kinematics=kinematics,
+        base_origin=(
+            geometry.base_x,
+            -geometry.rail_direction * geometry.rail_centre,
+            geometry.base_height,
+        ),
+        base_yaw=geometry.base_yaw,
+        rail_axis=(0.0, geometry.rail_direction, 0.0),
+        rail_limits=RAIL_TRAVEL,
+        tip_offset=(0.0, 0.0, geometry.tip_length),
+        base_R_tool_down=geometry.tool_down,
+        table_height=geometry.mat_top,
+        workspace_min=(-0.2, -0.8, geometry.mat_top),
+        workspace_max=(0.8, 0.8, 1.2),
+        current_joints=tuple(float(v) for v in home.q),
+        current_rail=home_rail,
+    )
+
+
+def scene_and_targets(centre=(0.35, 0.0)) -> tuple[Scene, list[Target]]:
+    v, u = np.mgrid[0:ROWS, 0:COLS].astype(float)
+    heights = np.zeros((ROWS, COLS))
+    targets = []
+    for label, (x, y, gap) in enumerate(
+        ((0.30, 0.12, 0.0), (0.33, 0.0, 0.0), (0.36, -0.12, 180.0))
+    ):
+        cu, cv = (COLS - 1) / 2 + (x - centre[0]) / GSD, (ROWS - 1) / 2 - (y - centre[1]) / GSD
+        du, dv = u - cu, v - cv
+        pile = np.where(np.hypot(du, dv) * GSD < 0.06, 0.04, 0.0)
+        angle = math.radians(gap)
+        along = du * math.cos(angle) + dv * math.sin(angle)
+        across = -du * math.sin(angle) + dv * math.cos(angle)
+        pile[(along > 0) & (np.abs(across) * GSD < 0.02)] = 0.0
+        heights = np.maximum(heights, pile)
+        square = np.array([[cu - 3, cv - 3], [cu + 3, cv - 3], [cu + 3, cv + 3], [cu - 3, cv + 3]])
+        targets.append(Target(label, 1.0, square, (cu, cv), 36, 1.0))
+    pose = np.eye(4)
+    pose[:3, :3] = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
+    pose[:3, 3] = (centre[0], centre[1], CellGeometry().mat_top + CAMERA_HEIGHT)
+    scene = Scene(
+        cube=np.zeros((ROWS, COLS, 2), dtype=np.float32),
+        wavelengths=np.array([500.0, 600.0]),
+        valid=np.ones((ROWS, COLS), dtype=bool),
+        depth=(CAMERA_HEIGHT - heights).astype(np.float32),
+        intrinsics=CameraIntrinsics(FOCAL, FOCAL, (COLS - 1) / 2, (ROWS - 1) / 2, COLS, ROWS),
+        pose=pose,
+    )
+    return scene, targets
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=20)
+    args = parser.parse_args()
+
+    cell = cell_model()
+    scene, targets = scene_and_targets()
+    planner = RadialPushPlanner()
+    plans = planner.plan(scene, None, targets, cell)  # warm up imports and caches
+    seconds = []
+    for _ in range(args.repeat):
+        started = time.perf_counter()
+        plans = planner.plan(scene, None, targets, cell)
+        seconds.append(time.perf_counter() - started)
+    best, median = min(seconds), statistics.median(seconds)
+    for plan in plans:
+        samples = 0 if plan.trajectory is None else plan.trajectory.times.size
+        duration = 0.0 if plan.trajectory is None else plan.trajectory.duration
+        print(
+            f"target {plan.label}: {plan.status.value:>5}  direction "
+            f"{math.degrees(plan.direction):5.1f} deg  volume {plan.volume * 1e6:7.2f} cm^3  "
+            f"rail {plan.rail_position:.3f} m  {samples} samples, {duration:.2f} s of motion"
+        )
+    per_target = median / len(targets)
+    print(
+        f"3 targets: best {1000 * best:.1f} ms, median {1000 * median:.1f} ms "
+        f"(bar: < {1000 * BAR_SECONDS:.0f} ms) over {args.repeat} runs"
+    )
+    print(
+        f"per target: {1000 * per_target:.1f} ms (median), paper ~{PAPER_SECONDS_PER_TARGET:.0f} s:"
+        f" {PAPER_SECONDS_PER_TARGET / per_target:.0f} x faster"
+    )
+    print("bar met" if median < BAR_SECONDS else "bar NOT met")
+
+
+if __name__ == "__main__":
+    main()

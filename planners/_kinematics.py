@@ -1,0 +1,263 @@
+"""The planner's frozen workcell model: an injected UR3e kinematics, the rail, limits, state.
+
+The planners sit beside `clutterscope.drivers`, not above it, so they do not import its UR3e
+model: the orchestrator injects it (`clutterscope.drivers.Ur3eKinematics` satisfies
+`ArmKinematics`). The few DH numbers the safety check needs to place every joint frame are
+copied here from the published table; `drivers/_ur3e.py` is the other user of that table.
+
+Frames: `world` (x over the table, y along the rail, z up, the table plane at
+`CellModel.table_height`), `base` (the arm controller's base frame, carried by the rail),
+`tool` (the flange) and `tip` (the closed gripper's fingertips).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "UR3E_DH_A",
+    "UR3E_DH_ALPHA",
+    "UR3E_DH_D",
+    "UR3E_POSITION_LIMITS",
+    "UR3E_SPEED_LIMITS",
+    "ArmKinematics",
+    "CellModel",
+    "IkSolution",
+    "dh_frames",
+]
+
+FloatArray = npt.NDArray[np.float64]
+
+# The published UR3e DH table (metres, radians); `drivers/_ur3e.py` builds its model from it.
+UR3E_DH_D = (0.15185, 0.0, 0.0, 0.13105, 0.08535, 0.0921)
+UR3E_DH_A = (0.0, -0.24355, -0.2132, 0.0, 0.0, 0.0)
+UR3E_DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+
+Joints6 = tuple[float, float, float, float, float, float]
+Vector3 = tuple[float, float, float]
+
+_TURN = 2 * math.pi
+UR3E_POSITION_LIMITS: Joints6 = (_TURN, _TURN, math.pi, _TURN, _TURN, _TURN)
+"""Symmetric joint position limits, rad: +/- 360 deg, elbow +/- 180 deg (UR3e manual)."""
+UR3E_SPEED_LIMITS: Joints6 = (math.pi, math.pi, math.pi, _TURN, _TURN, _TURN)
+"""Joint speed limits, rad/s: 180 deg/s base, shoulder, elbow; 360 deg/s wrists."""
+
+
+@runtime_checkable
+class IkSolution(Protocol):
+    """What an IK solve returns (`clutterscope.drivers.IkResult` is one)."""
+
+    @property
+    def ok(self) -> bool:
+        """Whether `q` is a solution."""
+        ...
+
+    @property
+    def q(self) -> FloatArray:
+        """The six joint angles, rad (not a solution unless `ok`)."""
+        ...
+
+    @property
+    def status(self) -> enum.Enum:
+        """Why it failed, when it did."""
+        ...
+
+
+@runtime_checkable
+class ArmKinematics(Protocol):
+    """Forward and inverse kinematics of the six-joint arm in its base frame."""
+
+    def forward(self, q: npt.ArrayLike) -> FloatArray:
+        """Flange pose base_T_tool (4, 4) for six joint angles `q`."""
+        ...
+
+    def inverse(
+        self, base_T_tool: npt.ArrayLike, q_seed: npt.ArrayLike, *, use_analytic: bool = True
+    ) -> IkSolution:
+        """Joints that put the flange at `base_T_tool`, searched from `q_seed`."""
+        ...
+
+
+def dh_frames(q: npt.ArrayLike) -> FloatArray:
+    """The UR3e's base and six DH link frames in the base frame, for many configurations.
+
+    An independent check of the injected kinematics (the safety check uses it): the DH
+    product Rz(theta) Tz(d) Tx(a) Rx(alpha) per joint, vectorised over samples.
+
+    Args:
+        q: (K, 6) or (6,) joint angles, rad.
+
+    Returns:
+        (K, 7, 4, 4) base_T_link: the base, then the frame after each joint (the last is the
+        flange, base_T_tool).
+    """
+    angles = np.atleast_2d(np.asarray(q, dtype=float))
+    count = angles.shape[0]
+    frames = np.empty((count, 7, 4, 4))
+    frames[:, 0] = np.eye(4)
+    for j, (d, a, alpha) in enumerate(zip(UR3E_DH_D, UR3E_DH_A, UR3E_DH_ALPHA, strict=True)):
+        c, s = np.cos(angles[:, j]), np.sin(angles[:, j])
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        link = np.zeros((count, 4, 4))
+        link[:, 0] = np.stack([c, -s * ca, s * sa, a * c], axis=-1)
+        link[:, 1] = np.stack([s, c * ca, -c * sa, a * s], axis=-1)
+        link[:, 2] = (0.0, sa, ca, d)
+        link[:, 3] = (0.0, 0.0, 0.0, 1.0)
+        frames[:, j + 1] = frames[:, j] @ link
+    return frames
+
+
+@dataclass(frozen=True, eq=False)
+class CellModel:
+    """The immutable workcell the planner plans in (SI units, world frame).
+
+    The base rides a rail: world_T_base(r) is a translation by `base_origin + r * rail_axis`
+    followed by a yaw of `base_yaw` about world z. The planner's joint vector is
+    (rail, q1, ..., q6), the rail first as in `clutterscope.drivers.Ur3eKinematics`.
+
+    Attributes:
+        kinematics: The arm's kinematics in its base frame (injected by the orchestrator).
+        base_origin: World position of the base frame at rail position 0, m.
+        base_yaw: Rotation of the base frame about world z, rad.
+        rail_axis: Unit world direction the base moves in as the rail position grows.
+        rail_limits: Rail travel (low, high), m.
+        rail_speed_limit: Rail speed limit, m/s.
+        rail_acceleration_limit: Rail acceleration limit, m/s^2.
+        tip_offset: The tip in the flange frame, m (tool_T_tip is this translation).
+        base_R_tool_down: Rows of the pointing-down flange orientation in the base frame.
+        table_height: World z of the surface objects rest on (the mat's top), m.
+        joint_lower: Lower joint position limits, rad.
+        joint_upper: Upper joint position limits, rad.
+        joint_speed_limits: Joint speed limits, rad/s.
+        joint_acceleration_limit: Joint acceleration limit for joint-space moves, rad/s^2
+            (ur_rtde's moveJ default; UR publishes none).
+        joint_jerk_limit: Joint jerk limit for joint-space moves, rad/s^3.
+        cartesian_acceleration_limit: Path acceleration on straight lines, m/s^2 (moveL's).
+        cartesian_jerk_limit: Path jerk on straight lines, m/s^3.
+        workspace_min: Lower corner of the box the tip must stay in, world m.
+        workspace_max: Upper corner of that box, world m.
+        current_joints: The arm's joints now (and where a plan returns to), rad.
+        current_rail: The rail position now (and where a plan returns to), m.
+        control_period: Sampling period of planned trajectories, s.
+    """
+
+    kinematics: ArmKinematics
+    base_origin: Vector3
+    base_yaw: float
+    rail_axis: Vector3
+    rail_limits: tuple[float, float]
+    tip_offset: Vector3
+    base_R_tool_down: tuple[Vector3, Vector3, Vector3]  # noqa: N815 -- frames naming
+    table_height: float
+    workspace_min: Vector3
+    workspace_max: Vector3
+    current_joints: Joints6
+    current_rail: float
+    rail_speed_limit: float = 0.1
+    rail_acceleration_limit: float = 0.5
+    joint_lower: Joints6 = (-_TURN, -_TURN, -math.pi, -_TURN, -_TURN, -_TURN)
+    joint_upper: Joints6 = UR3E_POSITION_LIMITS
+    joint_speed_limits: Joints6 = UR3E_SPEED_LIMITS
+    joint_acceleration_limit: float = 1.4
+    joint_jerk_limit: float = 14.0
+    cartesian_acceleration_limit: float = 1.2
+    cartesian_jerk_limit: float = 12.0
+    control_period: float = 0.008
+
+    def __post_init__(self) -> None:
+        """Check the shapes and values a plan relies on.
+
+        Raises:
+            ValueError: On a non-unit rail axis, empty rail travel or workspace, or a
+                non-positive limit or period.
+        """
+        if not math.isclose(float(np.linalg.norm(self.rail_axis)), 1.0, abs_tol=1e-9):
+            raise ValueError("rail_axis must be a unit vector")
+        if not self.rail_limits[0] <= self.rail_limits[1]:
+            raise ValueError("rail_limits must be (low, high)")
+        if not np.all(np.asarray(self.workspace_min) < np.asarray(self.workspace_max)):
+            raise ValueError("workspace_min must be below workspace_max on every axis")
+        positive = (
+            self.rail_speed_limit,
+            self.rail_acceleration_limit,
+            self.joint_acceleration_limit,
+            self.joint_jerk_limit,
+            self.cartesian_acceleration_limit,
+            self.cartesian_jerk_limit,
+            self.control_period,
+            *self.joint_speed_limits,
+        )
+        if min(positive) <= 0.0:
+            raise ValueError("limits and the control period must be positive")
+
+    @property
+    def tool_T_tip(self) -> FloatArray:  # noqa: N802 -- frames naming
+        """The tip in the flange frame, (4, 4)."""
+        pose = np.eye(4)
+        pose[:3, 3] = self.tip_offset
+        return pose
+
+    @property
+    def world_R_base(self) -> FloatArray:  # noqa: N802 -- frames naming
+        """The base frame's orientation in the world, (3, 3)."""
+        c, s = math.cos(self.base_yaw), math.sin(self.base_yaw)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def world_T_base(self, rail_position: float) -> FloatArray:  # noqa: N802 -- frames naming
+        """The base frame in the world with the carriage at `rail_position` (m), (4, 4)."""
+        pose = np.eye(4)
+        pose[:3, :3] = self.world_R_base
+        pose[:3, 3] = np.asarray(self.base_origin) + rail_position * np.asarray(self.rail_axis)
+        return pose
+
+    def rail_in_line_with(self, world_point: npt.ArrayLike) -> float:
+        """The rail position that brings the base nearest `world_point` along the rail, m.
+
+        Not clipped to the travel: compare with `rail_limits` to see whether the rail alone
+        can bring the base in line.
+        """
+        offset = np.asarray(world_point, dtype=float) - np.asarray(self.base_origin)
+        return float(offset @ np.asarray(self.rail_axis))
+
+    def base_T_tool_for_tip(  # noqa: N802 -- frames naming
+        self, world_tip: npt.ArrayLike, rail_position: float
+    ) -> FloatArray:
+        """The pointing-down flange pose that puts the tip at `world_tip`, base frame (4, 4)."""
+        base_T_world = np.linalg.inv(self.world_T_base(rail_position))
+        tip_in_base = base_T_world @ np.r_[np.asarray(world_tip, dtype=float), 1.0]
+        pose = np.eye(4)
+        pose[:3, :3] = np.asarray(self.base_R_tool_down, dtype=float)
+        pose[:3, 3] = tip_in_base[:3] - pose[:3, :3] @ np.asarray(self.tip_offset)
+        return pose
+
+    def world_tip(self, joints: npt.ArrayLike) -> FloatArray:
+        """World tip position for a planner joint vector (rail, q1..q6), (3,)."""
+        state = np.asarray(joints, dtype=float)
+        world_T_tool = self.world_T_base(float(state[0])) @ self.kinematics.forward(state[1:])
+        return np.asarray((world_T_tool @ self.tool_T_tip)[:3, 3], dtype=float)
+
+    @property
+    def current_state(self) -> FloatArray:
+        """The planner joint vector now: (rail, q1..q6), (7,)."""
+        return np.array([self.current_rail, *self.current_joints], dtype=float)
+
+    @property
+    def lower_limits(self) -> FloatArray:
+        """Lower position limits of (rail, q1..q6), (7,)."""
+        return np.array([self.rail_limits[0], *self.joint_lower], dtype=float)
+
+    @property
+    def upper_limits(self) -> FloatArray:
+        """Upper position limits of (rail, q1..q6), (7,)."""
+        return np.array([self.rail_limits[1], *self.joint_upper], dtype=float)
+
+    @property
+    def speed_limits(self) -> FloatArray:
+        """Speed limits of (rail, q1..q6), (7,), m/s and rad/s."""
+        return np.array([self.rail_speed_limit, *self.joint_speed_limits], dtype=float)

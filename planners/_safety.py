@@ -1,0 +1,142 @@
+"""`check_plan`: an independent safety check of a planned push before anything executes it.
+
+The check recomputes the tip and every joint frame from the sampled joints with its own DH
+product (`dh_frames`), not with the kinematics the planner used, and checks the workspace box,
+the table clearance (lower only in the push segment, down to the push height), joint positions
+and joint speeds (finite differences of the samples) and that no joint frame is below the
+table. It returns every reason a plan fails, not just the first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ._kinematics import CellModel, FloatArray, dh_frames
+from ._trajectory import Segment
+
+if TYPE_CHECKING:
+    from ._radial import PushPlan
+
+__all__ = ["SafetyEnvelope", "SafetyVerdict", "check_plan"]
+
+POSITION_TOLERANCE = 1e-4
+"""Slack on heights and the workspace box, m (well below the 1 mm line sampling)."""
+_JOINTS = ("rail", "q1", "q2", "q3", "q4", "q5", "q6")
+SPEED_TOLERANCE = 1e-6
+"""Relative slack on joint speed limits (floating point only)."""
+
+
+@dataclass(frozen=True, eq=False)
+class SafetyEnvelope:
+    """What a safe plan keeps to.
+
+    Attributes:
+        cell: The workcell: rail and base frames, tip, table, limits and workspace box.
+        clearance: Least tip height above the table outside the push segment, m.
+        push_height: Least tip height above the table in the push segment, m.
+        link_clearance: Least height of every joint frame above the table, m.
+        position_tolerance: Slack on heights and the box, m.
+    """
+
+    cell: CellModel
+    clearance: float = 0.01
+    push_height: float = 0.01
+    link_clearance: float = 0.0
+    position_tolerance: float = POSITION_TOLERANCE
+
+
+@dataclass(frozen=True)
+class SafetyVerdict:
+    """The outcome of `check_plan`.
+
+    Attributes:
+        ok: Whether the plan may run.
+        reasons: Why not, one line per violated rule (empty when ok).
+    """
+
+    ok: bool
+    reasons: tuple[str, ...]
+
+
+def _tip_and_links(envelope: SafetyEnvelope, joints: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """World tip positions (K, 3) and joint frame origins (K, 7, 3) of sampled joints."""
+    cell = envelope.cell
+    frames = dh_frames(joints[:, 1:])
+    world_R_base = cell.world_R_base
+    base_at = np.asarray(cell.base_origin) + joints[:, :1] * np.asarray(cell.rail_axis)
+    links = np.einsum("ij,kmj->kmi", world_R_base, frames[:, :, :3, 3]) + base_at[:, None, :]
+    flange = frames[:, -1]
+    tip_in_base = flange[:, :3, 3] + np.einsum("kij,j->ki", flange[:, :3, :3], cell.tip_offset)
+    tip = tip_in_base @ world_R_base.T + base_at
+    return tip, links
+
+
+def check_plan(plan: PushPlan, envelope: SafetyEnvelope) -> SafetyVerdict:
+    """Check a plan's sampled trajectory against the safety envelope.
+
+    Args:
+        plan: A `PushPlan` with a trajectory.
+        envelope: The limits to keep to.
+
+    Returns:
+        A `SafetyVerdict`; a plan without a trajectory is not ok.
+    """
+    trajectory = plan.trajectory
+    if trajectory is None or trajectory.times.size == 0:
+        return SafetyVerdict(False, ("the plan has no trajectory",))
+    cell = envelope.cell
+    tol = envelope.position_tolerance
+    times, joints = trajectory.times, trajectory.joints
+    reasons: list[str] = []
+    if joints.ndim != 2 or joints.shape != (times.size, 7) or not np.all(np.isfinite(joints)):
+        return SafetyVerdict(False, ("the trajectory is not a finite (K, 7) joint array",))
+    if times.size > 1 and not np.all(np.diff(times) > 0.0):
+        return SafetyVerdict(False, ("the trajectory's times do not strictly increase",))
+
+    tip, links = _tip_and_links(envelope, joints)
+    low, high = np.asarray(cell.workspace_min) - tol, np.asarray(cell.workspace_max) + tol
+    outside = np.any((tip < low) | (tip > high), axis=1)
+    if outside.any():
+        k = int(np.argmax(outside))
+        reasons.append(
+            f"tip leaves the workspace box at t = {times[k]:.3f} s "
+            f"({trajectory.segments[k]}, tip at {np.round(tip[k], 4).tolist()} m)"
+        )
+    height = tip[:, 2] - cell.table_height
+    pushing = trajectory.mask(Segment.PUSH)
+    floor = np.where(pushing, envelope.push_height, envelope.clearance) - tol
+    low_tip = height < floor
+    if low_tip.any():
+        k = int(np.argmax(low_tip))
+        reasons.append(
+            f"tip {1000 * height[k]:.1f} mm above the table at t = {times[k]:.3f} s "
+            f"({trajectory.segments[k]}), below the {1000 * (floor[k] + tol):.1f} mm allowed"
+        )
+    link_height = links[:, :, 2] - cell.table_height
+    low_link = link_height < envelope.link_clearance - tol
+    if low_link.any():
+        k, frame = (int(i) for i in np.unravel_index(int(np.argmax(low_link)), low_link.shape))
+        reasons.append(
+            f"joint frame {frame} {1000 * link_height[k, frame]:.1f} mm above the table at "
+            f"t = {times[k]:.3f} s ({trajectory.segments[k]}), below the table clearance"
+        )
+    beyond = (joints < cell.lower_limits) | (joints > cell.upper_limits)
+    if beyond.any():
+        k, j = (int(i) for i in np.unravel_index(int(np.argmax(beyond)), beyond.shape))
+        reasons.append(
+            f"joint {_JOINTS[j]} at {joints[k, j]:.4f} beyond its limits at t = {times[k]:.3f} s"
+        )
+    if times.size > 1:
+        speed = np.abs(np.diff(joints, axis=0)) / np.diff(times)[:, None]
+        fast = speed > cell.speed_limits * (1.0 + SPEED_TOLERANCE)
+        if fast.any():
+            k, j = (int(i) for i in np.unravel_index(int(np.argmax(fast)), fast.shape))
+            reasons.append(
+                f"joint {_JOINTS[j]} at {speed[k, j]:.3f}/s over its "
+                f"{cell.speed_limits[j]:.3f}/s limit at t = {times[k]:.3f} s "
+                f"({trajectory.segments[k]})"
+            )
+    return SafetyVerdict(not reasons, tuple(reasons))
