@@ -21,42 +21,14 @@ import time
 import numpy as np
 
 from clutterscope.detectors import CameraIntrinsics, Scene, Target
-from clutterscope.drivers import Ur3eKinematics
-from clutterscope.drivers._mock_arm import HOME_JOINTS
-from clutterscope.drivers._sim_cell import CellGeometry
-from clutterscope.drivers._ur3e import RAIL_TRAVEL
-from clutterscope.planners import CellModel, RadialPushPlanner
+from clutterscope.drivers.mock import CellGeometry
+from clutterscope.orchestrator._plan import simulated_cell_model
+from clutterscope.planners import RadialPushPlanner
 
 PAPER_SECONDS_PER_TARGET = 7.0
 BAR_SECONDS = 0.150
 CAMERA_HEIGHT, FOCAL, ROWS, COLS = 0.70, 400.0, 240, 320
 GSD = CAMERA_HEIGHT / FOCAL
-
-
-def cell_model() -> CellModel:
-    geometry = CellGeometry()
-    kinematics = Ur3eKinematics()
-    home_rail, home_pose = geometry.tof_home()
-    home = kinematics.inverse(home_pose, HOME_JOINTS)
-    assert home.ok
-    return CellModel(
-        kinematics=kinematics,
-        base_origin=(
-            geometry.base_x,
-            -geometry.rail_direction * geometry.rail_centre,
-            geometry.base_height,
-        ),
-        base_yaw=geometry.base_yaw,
-        rail_axis=(0.0, geometry.rail_direction, 0.0),
-        rail_limits=RAIL_TRAVEL,
-        tip_offset=(0.0, 0.0, geometry.tip_length),
-        base_R_tool_down=geometry.tool_down,
-        table_height=geometry.mat_top,
-        workspace_min=(-0.2, -0.8, geometry.mat_top),
-        workspace_max=(0.8, 0.8, 1.2),
-        current_joints=tuple(float(v) for v in home.q),
-        current_rail=home_rail,
-    )
 
 
 def scene_and_targets(centre=(0.35, 0.0)) -> tuple[Scene, list[Target]]:
@@ -95,7 +67,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=20)
     args = parser.parse_args()
 
-    cell = cell_model()
+    cell = simulated_cell_model()
     scene, targets = scene_and_targets()
     planner = RadialPushPlanner()
     plans = planner.plan(scene, None, targets, cell)  # warm up imports and caches

@@ -34,6 +34,7 @@ from ._protocol import (
 )
 from ._ur3e import (
     POSITION_LIMITS,
+    RAIL_TRAVEL,
     SPEED_LIMITS,
     UR3E_DH,
     IkResult,
@@ -47,6 +48,7 @@ __all__ = [
     "LINE_BANDS",
     "LINE_PIXELS",
     "POSITION_LIMITS",
+    "RAIL_TRAVEL",
     "SPEED_LIMITS",
     "UR3E_DH",
     "Arm",

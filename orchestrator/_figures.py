@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -9,8 +10,9 @@ import numpy as np
 import numpy.typing as npt
 
 from clutterscope.detectors import Priorities
+from clutterscope.planners import PushPlan
 
-__all__ = ["save_heatmap", "save_priorities", "save_stage_figures"]
+__all__ = ["save_heatmap", "save_plans", "save_priorities", "save_stage_figures"]
 
 
 def save_heatmap(
@@ -133,3 +135,31 @@ def _stretch(array: npt.NDArray[np.floating]) -> npt.NDArray[np.float64]:
             low, high = np.percentile(finite, [1.0, 99.0])
             out[:, :, channel] = np.clip((plane - low) / max(high - low, 1e-12), 0.0, 1.0)
     return np.nan_to_num(out)
+
+
+def save_plans(plans: Sequence[PushPlan], rgb: npt.NDArray[np.uint8], path: Path) -> Path:
+    """Push plans on the colour image: every candidate ray faint, the chosen push strong."""
+    plt = _pyplot()
+    figure, axes = plt.subplots(figsize=(6.5, 5.5), dpi=110)
+    axes.imshow(rgb)
+    for rank, plan in enumerate(plans, start=1):
+        u, v = plan.centroid_px
+        length = 40.0
+        for angle in plan.candidate_directions:
+            axes.plot([u, u + length * np.cos(angle)], [v, v + length * np.sin(angle)],
+                      color="white", alpha=0.25, linewidth=0.7)  # fmt: skip
+        colour = "lime" if plan.ok else "red"
+        if plan.start_px is not None and plan.end_px is not None:
+            (u0, v0), (u1, v1) = plan.start_px, plan.end_px
+            axes.annotate("", xy=(u1, v1), xytext=(u0, v0),
+                          arrowprops={"arrowstyle": "->", "color": colour, "lw": 2.0})  # fmt: skip
+        axes.plot(u, v, marker="o", color=colour, markersize=4)
+        label = f"{rank}" if plan.ok else f"{rank}: {plan.status.value}"
+        axes.annotate(label, (u, v), color=colour, fontsize=8,
+                      xytext=(5, -5), textcoords="offset points")  # fmt: skip
+    axes.set_title("pushes: candidates (faint) and chosen (arrow)", fontsize=10)
+    axes.set_axis_off()
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path

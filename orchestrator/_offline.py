@@ -88,7 +88,7 @@ class DetectResult:
         """The JSON object `clutterscope detect --json` prints."""
         return {
             "detector": self.detector,
-            "scene": str(self.scene),
+            "scene": str(self.scene.absolute()),
             "shape": list(self.shape),
             "seconds": round(self.seconds, 6),
             "auc_roc": self.auc_roc,

@@ -97,6 +97,17 @@ def _build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate.set_defaults(handler=_cmd_evaluate)
 
+    plan = commands.add_parser("plan", help="plan pushes for a scored scene")
+    plan.add_argument(
+        "path", type=Path, metavar="SCENE_DIR", help="what `detect --out` wrote for a scene"
+    )
+    plan.add_argument("--targets", type=int, default=3, help="targets to plan (default 3)")
+    plan.add_argument("--planner", default="radial-push", help="planner name")
+    plan.add_argument("--out", type=Path, help="folder for plans.json and plans.png "
+                      "(default: SCENE_DIR/plans)")  # fmt: skip
+    plan.add_argument("--json", action="store_true", help="print one JSON object")
+    plan.set_defaults(handler=_cmd_plan)
+
     sim = commands.add_parser("sim", help="the simulated workcell")
     sim_commands = sim.add_subparsers(title="sim commands", metavar="COMMAND")
     scenarios = sim_commands.add_parser("scenarios", help="list the simulated scenarios")
@@ -288,6 +299,35 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     console.print(table)
     for path, why in result.skipped:
         console.print(f"skipped {path}: {why}", highlight=False)
+    return EXIT_OK
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from clutterscope.plugins import load_registry
+
+    from ._plan import plan_scene
+
+    if args.targets < 1:
+        raise UserError(f"--targets must be at least 1, got {args.targets}")
+    out = args.out or args.path / "plans"
+    with _status(f"planning pushes for {args.path}", enabled=not args.json):
+        result = plan_scene(
+            load_registry(), args.path, planner=args.planner, targets=args.targets, out_dir=out
+        )
+    document = result.to_dict()
+    if args.json:
+        _print_json(document)
+        return EXIT_OK
+    print(f"{result.planner}: {len(result.plans)} targets in {result.seconds * 1000:.1f} ms")
+    for row in document["plans"]:
+        verdict = "safe" if row["safe"] else "REFUSED: " + "; ".join(row["reasons"])
+        where = row["start_world_m"] and " -> ".join(
+            f"({', '.join(f'{v:.3f}' for v in p)})"
+            for p in (row["start_world_m"], row["end_world_m"])
+        )
+        print(f"  target {row['target']}: {row['status']}, {verdict}; push {where or '-'} m, "
+              f"volume {row['volume_m3']}, {row['duration_s']} s")  # fmt: skip
+    print(f"plans: {out / 'plans.json'}\nfigure: {out / 'plans.png'}")
     return EXIT_OK
 
 

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
 from clutterscope.detectors import CameraIntrinsics, Scene, Target
-from clutterscope.drivers import Ur3eKinematics
-from clutterscope.drivers._mock_arm import HOME_JOINTS
-from clutterscope.drivers._sim_cell import CellGeometry
-from clutterscope.drivers._ur3e import RAIL_TRAVEL
+from clutterscope.drivers.mock import CellGeometry
+from clutterscope.orchestrator._plan import simulated_cell_model
 from clutterscope.planners import CellModel
 
 CAMERA_HEIGHT = 0.70
@@ -21,32 +20,8 @@ GSD = CAMERA_HEIGHT / FOCAL
 
 
 def cell_model(**overrides: object) -> CellModel:
-    """The planner's model of `CellGeometry()`, at the ToF home pose."""
-    geometry = CellGeometry()
-    kinematics = Ur3eKinematics()
-    home_rail, home_pose = geometry.tof_home()
-    home = kinematics.inverse(home_pose, HOME_JOINTS)
-    assert home.ok
-    values: dict[str, object] = {
-        "kinematics": kinematics,
-        "base_origin": (
-            geometry.base_x,
-            -geometry.rail_direction * geometry.rail_centre,
-            geometry.base_height,
-        ),
-        "base_yaw": geometry.base_yaw,
-        "rail_axis": (0.0, geometry.rail_direction, 0.0),
-        "rail_limits": RAIL_TRAVEL,
-        "tip_offset": tuple(float(v) for v in geometry.tool_T_tip[:3, 3]),
-        "base_R_tool_down": geometry.tool_down,
-        "table_height": geometry.mat_top,
-        "workspace_min": (-0.2, -0.8, geometry.mat_top),
-        "workspace_max": (0.8, 0.8, 1.2),
-        "current_joints": tuple(float(v) for v in home.q),
-        "current_rail": home_rail,
-    }
-    values.update(overrides)
-    return CellModel(**values)  # type: ignore[arg-type]
+    """The planner's model of the simulated cell at the ToF home pose, with overrides."""
+    return dataclasses.replace(simulated_cell_model(), **overrides)  # type: ignore[arg-type]
 
 
 def look_down_scene(heights: np.ndarray, centre: tuple[float, float] = SCENE_CENTRE) -> Scene:
