@@ -6,7 +6,8 @@ scenario is scanned with `clutterscope sim scan`, registered with `clutterscope 
 (default mode) and scored with `clutterscope detect` against the ToF anomaly mask, exactly the
 commands a user runs.
 
-Run: .venv/bin/python benchmarks/bench_cell_detection.py [--seeds 0 1 2] [--ablation] [--out DIR]
+Run: .venv/bin/python benchmarks/bench_cell_detection.py [--seeds 0 1 2] [--ablation]
+     [--out DIR [--reuse]]
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--ablation", action="store_true", help="add kmeans-ae training=all")
     parser.add_argument("--out", type=Path, help="keep scans and results here")
+    parser.add_argument(
+        "--reuse", action="store_true", help="keep scans already registered under --out"
+    )
     args = parser.parse_args()
     detectors = [("rx", []), ("kmeans-ae", [])]
     if args.ablation:
@@ -50,9 +54,11 @@ def main() -> None:
         for scenario in PAPER:
             for seed in args.seeds:
                 scan = root / f"{scenario}-{seed}" / "scan"
-                run("sim", "scan", "--scenario", scenario, "--seed", str(seed), "--out", str(scan))
                 registered = scan.parent / "registered"
-                run("register", str(scan), "--out", str(registered))
+                if not (args.reuse and (registered / "scene.json").is_file()):
+                    run("sim", "scan", "--scenario", scenario, "--seed", str(seed),
+                        "--out", str(scan))  # fmt: skip
+                    run("register", str(scan), "--out", str(registered))
                 cells = []
                 for name, extra in detectors:
                     label = name + ("-all" if extra else "")

@@ -48,6 +48,13 @@ class KMeansAutoencoderDetector(BaseDetector):
         n_superpixels: SLIC superpixels; None adapts to the scene (1,000 on a large frame).
         compactness: SLIC's spatial weight m (paper: 10).
         purity_weight: weight of non-anomalous pixels in the superpixel vote (paper: 0.80).
+        exclude_anomaly_pixels: also leave out of training the pixels k-means put in the
+            anomaly class inside superpixels the vote kept (the paper's vote keeps or drops
+            whole superpixels; False, the default, is the paper's rule). On the simulated cell
+            the few anomaly pixels the vote lets through can be enough for the autoencoder to
+            learn them (leaves seed 1: AUC 0.777 with the paper's rule, 0.993 with the
+            exclusion), but on the remote-sensing benchmark the smallest cluster is a land
+            cover, not anomalies, and excluding it lowers the mean AUC from 0.949 to 0.943.
         training: "pure" (the two-stage method) or "all" (section 8.4's ablation).
         latent: autoencoder latent units (paper: 20).
         hidden: units of a hidden layer on each side of the latent one; 0 (the default) for
@@ -70,6 +77,7 @@ class KMeansAutoencoderDetector(BaseDetector):
         n_superpixels: int | None = None,
         compactness: float = 10.0,
         purity_weight: float = PAPER_PURITY_WEIGHT,
+        exclude_anomaly_pixels: bool = False,
         training: Training = "pure",
         latent: int = 20,
         hidden: int = 0,
@@ -84,6 +92,7 @@ class KMeansAutoencoderDetector(BaseDetector):
         self.n_superpixels = n_superpixels
         self.compactness = compactness
         self.purity_weight = purity_weight
+        self.exclude_anomaly_pixels = exclude_anomaly_pixels
         self.training = training
         self.latent = latent
         self.hidden = hidden
@@ -162,6 +171,8 @@ class KMeansAutoencoderDetector(BaseDetector):
         )
         self.timings_["superpixels"], clock = time.perf_counter() - clock, time.perf_counter()
         pure = pure_superpixels(labels.anomaly, scene.valid, segments, weight=self.purity_weight)
+        if self.exclude_anomaly_pixels:
+            pure &= ~labels.anomaly
         self.timings_["purity"] = time.perf_counter() - clock
         self.mnf_ = mnf
         self.cluster_sizes_ = labels.cluster_sizes
