@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -30,6 +28,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from _measure import run_measured
 
 from clutterscope.sim import CAMERA_WAVELENGTHS, list_scenarios, look_down_pose, write_scan
 
@@ -39,30 +38,6 @@ LINES, SAMPLES, BANDS = 4000, 640, 273
 LINE_F, LINE_CX, LINE_PERIOD = 1723.0, 319.5, 0.060
 STEP = 0.000125  # m per line: 4,000 lines over 0.5 m
 TOF_POS = (0.40, -0.06, 0.70)
-
-
-def run_measured(command: list[str]) -> tuple[float, int, str, str]:
-    """Wall time, peak RSS (VmHWM, polled), stdout and stderr of a child process."""
-    started = time.perf_counter()
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
-        child = subprocess.Popen(command, stdout=out, stderr=err)
-        peak = 0
-        status = Path(f"/proc/{child.pid}/status")
-        while child.poll() is None:
-            try:
-                for line in status.read_text().splitlines():
-                    if line.startswith("VmHWM:"):
-                        peak = max(peak, int(line.split()[1]) * 1024)
-            except (OSError, ValueError):
-                pass
-            time.sleep(0.05)
-        seconds = time.perf_counter() - started
-        out.seek(0)
-        err.seek(0)
-        stdout, stderr = out.read().decode(), err.read().decode()
-        if child.returncode:
-            raise RuntimeError(f"{' '.join(command)} exited {child.returncode}:\n{stderr}")
-        return seconds, peak, stdout, stderr
 
 
 # --- (a) the bar table --------------------------------------------------------------------
@@ -329,7 +304,7 @@ def paper_scale(folder: Path, save: bool) -> None:
     command = [sys.executable, __file__, "--child", str(folder)]
     if save:
         command += ["--child-save", str(folder / "registered")]
-    seconds, peak, stdout, _ = run_measured(command)
+    seconds, peak, stdout = run_measured(command)
     record = json.loads(stdout.strip().splitlines()[-1])
     err = record.get("reprojection_error_px", {})
     print(f"\npaper scale: 3 x {LINES} lines x {SAMPLES} px x {BANDS} bands -> {TOF_W} x {TOF_H}")
