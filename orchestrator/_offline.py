@@ -20,12 +20,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
-import numpy.typing as npt
 
 from clutterscope.detectors import (
     LoadedScene,
-    Priorities,
-    Scene,
     SceneError,
     colour_image,
     detection_metrics,
@@ -237,15 +234,21 @@ def detect(
         )
     scores32 = scores.astype(np.float32, copy=False)
     stages: dict[str, Any] = dict(getattr(instance, "stages_", None) or {})
-    priorities = prioritise_scene(scene, scores32, stages.get("superpixels"), k=targets)
+    image = colour_image(scene)  # computed once: a false-colour stand-in costs a pass over bands
+    # The detector's own superpixels when it made them (kmeans-ae does), else SLIC on the
+    # colour image, so a plugin detector gets the same targets as the built-ins.
+    labels = stages.get("superpixels")
+    if labels is None:
+        labels = superpixels(image)
+    priorities = prioritise(scores32, labels, scene.valid, k=targets)
     with staged_output(out_dir) as stage:
         np.save(stage / "scores.npy", scores32)
         title = f"{detector} on {scene.name}"
         if auc_roc is not None:
             title += f"  (AUC ROC {auc_roc:.4f}, PR {auc_pr:.4f})"
         save_heatmap(scores32, stage / "heatmap.png", title=title, truth=truth)
-        figures = save_stage_figures(stages, colour_image(scene), stage)
-        figures["priorities"] = save_priorities(priorities, colour_image(scene), stage)
+        figures = save_stage_figures(stages, image, stage)
+        figures["priorities"] = save_priorities(priorities, image, stage)
         np.save(stage / "superpixels.npy", priorities.superpixels)
         result = DetectResult(
             detector, path, scene.shape, seconds, auc_roc, auc_pr,
@@ -255,23 +258,6 @@ def detect(
         )  # fmt: skip
         (stage / "result.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
     return result
-
-
-def prioritise_scene(
-    scene: Scene,
-    scores: npt.NDArray[np.float32],
-    labels: npt.NDArray[np.int32] | None = None,
-    *,
-    k: int = 3,
-) -> Priorities:
-    """Superpixel priorities and the top-k push targets for any detector's scores.
-
-    Uses the detector's own superpixels when it made them (kmeans-ae does), else SLIC on the
-    scene's colour image, so a plugin detector gets the same targets as the built-ins.
-    """
-    if labels is None:
-        labels = superpixels(colour_image(scene))
-    return prioritise(scores, labels, scene.valid, k=k)
 
 
 def evaluate(
