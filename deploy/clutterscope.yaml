@@ -1,0 +1,67 @@
+# clutterscope daemon configuration: the simulated cell on one host.
+#
+#   clutterscope daemon --config deploy/clutterscope.yaml
+#   clutterscope daemon --config deploy/clutterscope.yaml --set cycle.pushes=1
+#
+# Every key is checked: an unknown or misspelt key is an error naming it. Distances are in
+# metres, times in seconds. deploy/README.md describes the pieces.
+
+# Cell name: every bus key starts clutterscope/<cell>/ (lower-case letters, digits, - and _).
+cell: sim-cell
+
+# The daemon's Zenoh session: a peer on loopback, nothing discovered by multicast. A CLI on
+# this host connects to tcp/127.0.0.1:7447.
+zenoh:
+  mode: peer                      # peer | client | router
+  listen: ["tcp/127.0.0.1:7447"]
+  connect: []
+  multicast_scouting: false
+  config_file: null               # a Zenoh JSON5 file merged first (TLS, limits)
+  user: null                      # usrpwd credentials; none on a loopback-only cell
+  password_env: null
+
+# One driver per device kind, all five required. backend: a driver plugin name
+# (`clutterscope plugins`); node: embedded (in the daemon) or remote (its own process,
+# `clutterscope driver serve KIND`, found over Zenoh); params: the backend's arguments.
+drivers:
+  lamp: {backend: mock, node: embedded, params: {}}
+  rail: {backend: mock, node: embedded, params: {}}
+  pushbroom: {backend: mock, node: embedded, params: {}}
+  tof: {backend: mock, node: embedded, params: {}}
+  arm: {backend: mock, node: embedded, params: {}}
+
+# The simulated cell behind the mock backends (`clutterscope sim scenarios` lists them).
+simulation:
+  scenario: lemons-bags
+  seed: 0
+  time_scale: 0.0                 # simulated s per wall s; 0 = as fast as possible
+
+# What one cycle does.
+cycle:
+  detector: kmeans-ae
+  detector_params: {}
+  planner: radial-push
+  planner_params: {}
+  pushes: 3                       # 0 = scan, detect and plan without touching the pile
+  targets: 3                      # top-k superpixels pushed towards
+  passes: 3                       # pushbroom passes per scan
+  registration: geometric         # geometric | homography
+  rescan: full                    # full | tof
+  reference_lines: 100            # lines per dark / white reference
+
+# Safety envelope every plan is checked against, m.
+safety:
+  clearance: 0.01                 # tip above the table outside the push segment
+  push_height: 0.01               # tip above the table during the push
+  link_clearance: 0.0             # every joint frame above the table
+
+run_store:
+  path: runs                      # relative to the daemon's working directory
+
+lamp_policy: keep_on              # keep_on | off_on_fault | off_after_cycle
+
+timeouts:
+  request: 2.0                    # one bus request
+  stop: 2.0                       # a safe-state action (stop, lamp off)
+  liveliness_grace: 1.0           # a remote driver's token may be missing this long
+  stage: 900.0                    # one cycle stage

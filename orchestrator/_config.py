@@ -1,0 +1,661 @@
+"""The daemon's configuration: one YAML file validated into typed models.
+
+`load_config(path)` reads a YAML file into a `DaemonConfig`; `default_config()` is the embedded
+simulated cell; `DaemonConfig.with_overrides(["cycle.pushes=1"])` applies the CLI's
+`--set key=value` items; `zenoh_config(settings)` builds the `zenoh.Config` of a session.
+
+Every model rejects unknown keys, and every problem is reported as one line naming its place,
+such as ``deploy/cell.yaml: drivers.lamp.backnd: unknown key``.
+
+Driver nodes (``clutterscope driver serve KIND --config FILE``) read the same file as the
+daemon: `load_driver_node_config(path, kind)` takes the kind's `drivers` entry, which must say
+``node: remote``, and the `node_zenoh` settings (the node's own user and endpoints) into a
+`DriverNodeConfig`. One file, copied to every host of the cell, describes the whole cell.
+
+Paths: a relative `zenoh.config_file` (and `node_zenoh.config_file`) is resolved against the
+YAML file's folder, and relative TLS and users-file paths inside that JSON5 file against the
+JSON5 file's folder (`resolve_zenoh_paths`); `run_store.path` is relative to the daemon's
+working directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Hashable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, Literal, TypeVar, get_args
+
+import yaml
+import zenoh
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from ._errors import UserError
+
+__all__ = [
+    "DRIVER_KINDS",
+    "ZENOH_PATH_KEYS",
+    "CycleConfig",
+    "DaemonConfig",
+    "DriverEntry",
+    "DriverKind",
+    "DriverNodeConfig",
+    "DriversConfig",
+    "RunStoreConfig",
+    "SafetyConfig",
+    "SimulationConfig",
+    "TimeoutsConfig",
+    "ZenohSettings",
+    "default_config",
+    "load_config",
+    "load_driver_node_config",
+    "read_zenoh_file",
+    "resolve_zenoh_paths",
+    "zenoh_config",
+]
+
+DriverKind = Literal["lamp", "rail", "pushbroom", "tof", "arm"]
+"""A device kind; the same names as `clutterscope.drivers.DeviceKind`."""
+
+DRIVER_KINDS: tuple[str, ...] = get_args(DriverKind)
+"""The device kinds a cell has, one driver each."""
+
+_M = TypeVar("_M", bound=BaseModel)
+
+# The cell name is one chunk of every bus key, so it keeps to characters that are never
+# special in a Zenoh key expression.
+_CELL = r"^[a-z0-9_-]+$"
+# Plugin and scenario names as the plugin registry spells them.
+_NAME = r"^[a-z0-9][a-z0-9._-]*$"
+_ENV_NAME = r"^[A-Za-z_][A-Za-z0-9_]*$"
+
+# Paths inside a Zenoh JSON5 file that name files; relative ones are resolved against the
+# JSON5 file's folder so that a config folder can be moved as a whole.
+ZENOH_PATH_KEYS: tuple[str, ...] = (
+    "transport/auth/usrpwd/dictionary_file",
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key",
+)
+
+
+class _Model(BaseModel):
+    """Base of every configuration model: strict about keys, immutable, finite numbers."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        frozen=True,
+        allow_inf_nan=False,
+        use_attribute_docstrings=True,
+        # YAML reads `cell: 2024` as a number; a name field takes it as the text it looks like.
+        coerce_numbers_to_str=True,
+        validate_default=True,
+    )
+
+
+def _check_endpoint(endpoint: str) -> str:
+    """Let Zenoh itself parse ``<protocol>/<address>``, so the check matches what it accepts."""
+    try:
+        zenoh.Config().insert_json5("listen/endpoints", json.dumps([endpoint]))
+    except zenoh.ZError:
+        raise ValueError(
+            f"{endpoint!r} is not a Zenoh endpoint such as 'tcp/127.0.0.1:7447'"
+        ) from None
+    return endpoint
+
+
+def _resolve_against(path: Path | None, info: ValidationInfo) -> Path | None:
+    base = info.context.get("base_dir") if isinstance(info.context, dict) else None
+    if path is None or path.is_absolute() or base is None:
+        return path
+    return Path(base) / path
+
+
+class ZenohSettings(_Model):
+    """One Zenoh session: mode, endpoints and credentials.
+
+    A `config_file` (Zenoh JSON5) is read first and supplies whatever has no field here (TLS,
+    transport limits); the fields here then override it. The password comes from `password`
+    or, better, from the environment variable named by `password_env`; it is never written
+    out (`password` is a `SecretStr`, shown as asterisks in dumps and run records).
+    """
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    """peer: talks to other peers directly; client: through a router; router: routes."""
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    """Endpoints to listen on, ``<protocol>/<address>``; none for a client (it takes none)."""
+    connect: list[str] = Field(default_factory=list)
+    """Endpoints to connect to: the router's, or other peers'."""
+    multicast_scouting: bool = False
+    """Find peers and routers by UDP multicast; off, only the endpoints above are used."""
+    config_file: Path | None = None
+    """A Zenoh JSON5 file merged first (TLS, access control); relative to this file's folder."""
+    user: str | None = Field(default=None, min_length=1)
+    """User name for ``transport/auth/usrpwd`` authentication."""
+    password: SecretStr | None = None
+    """The user's password, in the file (prefer `password_env`)."""
+    password_env: str | None = Field(default=None, pattern=_ENV_NAME)
+    """Name of an environment variable that holds the user's password."""
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, endpoints: list[str]) -> list[str]:
+        return [_check_endpoint(e) for e in endpoints]
+
+    @field_validator("config_file")
+    @classmethod
+    def _config_file(cls, path: Path | None, info: ValidationInfo) -> Path | None:
+        return _resolve_against(path, info)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _client_listens_nowhere(cls, data: Any) -> Any:
+        # The default listen endpoint suits a peer; a client, which cannot listen, drops it
+        # unless the file sets one (an error below).
+        if isinstance(data, dict) and data.get("mode") == "client" and "listen" not in data:
+            return {**data, "listen": []}
+        return data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ZenohSettings:
+        if self.mode == "client":
+            if self.listen:
+                raise ValueError("a client accepts no sessions: leave out listen, or use mode peer")
+            if not self.connect and not self.multicast_scouting:
+                raise ValueError(
+                    "a client needs connect endpoints (the router's) or multicast_scouting"
+                )
+        if self.password is not None and self.password_env is not None:
+            raise ValueError("give password or password_env, not both")
+        has_password = self.password is not None or self.password_env is not None
+        if self.user is None and has_password:
+            raise ValueError("a password needs a user")
+        if self.user is not None and not has_password:
+            raise ValueError(f"user {self.user!r} needs a password or password_env")
+        return self
+
+    def resolved_password(self, environ: Mapping[str, str] | None = None) -> str | None:
+        """The password, read from the environment when `password_env` names a variable.
+
+        Args:
+            environ: The environment; `os.environ` by default.
+
+        Returns:
+            The password, or None when no credentials are configured.
+
+        Raises:
+            UserError: `password_env` names a variable that is unset or empty.
+        """
+        if self.password is not None:
+            return self.password.get_secret_value()
+        if self.password_env is None:
+            return None
+        value = (os.environ if environ is None else environ).get(self.password_env)
+        if not value:
+            raise UserError(
+                f"the Zenoh password is read from ${self.password_env}, which is not set"
+            )
+        return value
+
+
+class DriverEntry(_Model):
+    """Which backend drives one device, and where it runs."""
+
+    backend: str = Field(pattern=_NAME)
+    """The driver plugin's name for this kind, e.g. "mock" (`clutterscope plugins` lists them)."""
+    node: Literal["embedded", "remote"] = "embedded"
+    """embedded: in the daemon's process; remote: its own process, found over Zenoh."""
+    params: dict[str, Any] = Field(default_factory=dict)
+    """Keyword arguments of the backend (host names, serial numbers, speeds in SI units)."""
+
+
+class DriversConfig(_Model):
+    """One driver per device kind; all five are required."""
+
+    lamp: DriverEntry
+    """The halogen lamp that lights the pushbroom line."""
+    rail: DriverEntry
+    """The linear rail that carries the arm and sweeps the pushbroom."""
+    pushbroom: DriverEntry
+    """The pushbroom hyperspectral camera."""
+    tof: DriverEntry
+    """The time-of-flight RGB-D camera."""
+    arm: DriverEntry
+    """The UR arm that pushes."""
+
+    def entry(self, kind: str) -> DriverEntry:
+        """The entry of one device kind.
+
+        Raises:
+            UserError: `kind` is not a device kind.
+        """
+        if kind not in DRIVER_KINDS:
+            raise UserError(f"unknown driver kind {kind!r}; choose from {', '.join(DRIVER_KINDS)}")
+        entry: DriverEntry = getattr(self, kind)
+        return entry
+
+
+class SimulationConfig(_Model):
+    """The simulated cell behind the mock backends."""
+
+    scenario: str = Field(default="lemons-bags", pattern=_NAME)
+    """A `clutterscope sim scenarios` name; checked when the simulated cell is built."""
+    seed: int = Field(default=0, ge=0)
+    """Seed of the pile and of the sensor noise."""
+    time_scale: float = Field(default=0.0, ge=0.0)
+    """Simulated seconds per wall second; 0 runs as fast as possible."""
+
+
+class CycleConfig(_Model):
+    """What one cycle does: detector, planner and the stages' counts."""
+
+    detector: str = Field(default="kmeans-ae", pattern=_NAME)
+    """Detector plugin name (`clutterscope plugins`)."""
+    detector_params: dict[str, Any] = Field(default_factory=dict)
+    """Keyword arguments of the detector's constructor."""
+    planner: str = Field(default="radial-push", pattern=_NAME)
+    """Planner plugin name (`clutterscope plugins`)."""
+    planner_params: dict[str, Any] = Field(default_factory=dict)
+    """Keyword arguments of the planner's constructor."""
+    pushes: int = Field(default=3, ge=0)
+    """Pushes per cycle; 0 scans, detects and plans without touching the pile."""
+    targets: int = Field(default=3, ge=1)
+    """Top-k superpixel targets the planner pushes towards."""
+    passes: int = Field(default=3, ge=1)
+    """Pushbroom passes per scan, mosaicked from the centre out."""
+    registration: Literal["geometric", "homography"] = "geometric"
+    """geometric: from the known poses; homography: SIFT + RANSAC between passes."""
+    rescan: Literal["full", "tof"] = "full"
+    """After the pushes: a full hyperspectral rescan, or a ToF frame only."""
+    reference_lines: int = Field(default=100, ge=1)
+    """Lines averaged into each dark and white reference."""
+
+
+class SafetyConfig(_Model):
+    """The safety envelope every plan is checked against (`planners.SafetyEnvelope`)."""
+
+    clearance: float = Field(default=0.01, ge=0.0)
+    """Least tip height above the table outside the push segment, m."""
+    push_height: float = Field(default=0.01, ge=0.0)
+    """Least tip height above the table in the push segment, m."""
+    link_clearance: float = Field(default=0.0, ge=0.0)
+    """Least height of every joint frame above the table, m."""
+
+
+class RunStoreConfig(_Model):
+    """Where runs are recorded."""
+
+    path: Path = Path("runs")
+    """Folder of the run folders; relative to the daemon's working directory."""
+
+
+class TimeoutsConfig(_Model):
+    """Bounds on every wait, s."""
+
+    request: float = Field(default=2.0, gt=0.0)
+    """One bus request (a driver rpc, a status query), s."""
+    stop: float = Field(default=2.0, gt=0.0)
+    """A safe-state action (arm and rail stop, lamp off), s."""
+    liveliness_grace: float = Field(default=1.0, gt=0.0)
+    """How long a remote driver's liveliness token may be missing before it counts as lost, s."""
+    stage: float = Field(default=900.0, gt=0.0)
+    """One cycle stage (prepare, scan, ..., report), s."""
+
+
+def _default_drivers() -> DriversConfig:
+    mock = DriverEntry(backend="mock")
+    return DriversConfig(lamp=mock, rail=mock, pushbroom=mock, tof=mock, arm=mock)
+
+
+class DaemonConfig(_Model):
+    """The whole daemon: cell, bus, drivers, simulation, cycle, safety, runs, timeouts.
+
+    `cell` and `drivers` are required; everything else has the defaults of the simulated cell.
+    """
+
+    cell: str = Field(pattern=_CELL)
+    """Cell name: every bus key starts ``clutterscope/<cell>/``."""
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    """The daemon's Zenoh session."""
+    node_zenoh: ZenohSettings | None = None
+    """The Zenoh session of each remote driver node; required when a driver is remote."""
+    drivers: DriversConfig
+    """One entry per device kind."""
+    simulation: SimulationConfig = Field(default_factory=SimulationConfig)
+    """The simulated cell of the mock backends."""
+    cycle: CycleConfig = Field(default_factory=CycleConfig)
+    """The stages' settings."""
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    """Safety envelope distances, m."""
+    run_store: RunStoreConfig = Field(default_factory=RunStoreConfig)
+    """Where runs are written."""
+    lamp_policy: Literal["keep_on", "off_on_fault", "off_after_cycle"] = "keep_on"
+    """keep_on: stays on; off_on_fault: off when a cycle faults; off_after_cycle: off after each."""
+    timeouts: TimeoutsConfig = Field(default_factory=TimeoutsConfig)
+    """Bounds on waits, s."""
+
+    @model_validator(mode="after")
+    def _remote_nodes_have_a_session(self) -> DaemonConfig:
+        remote = [k for k in DRIVER_KINDS if self.drivers.entry(k).node == "remote"]
+        if remote and self.node_zenoh is None:
+            raise ValueError(
+                f"remote drivers ({', '.join(remote)}) need node_zenoh: the Zenoh session "
+                "their nodes open (their own user and endpoints)"
+            )
+        return self
+
+    def with_overrides(self, overrides: Iterable[str]) -> DaemonConfig:
+        """A copy with ``key=value`` items applied, as the CLI's ``--set`` gives them.
+
+        Keys are dotted paths (``cycle.pushes``, ``drivers.arm.params.host``); values are read
+        as YAML (``1`` is a number, ``true`` a boolean, ``[a, b]`` a list, ``null`` None).
+
+        Args:
+            overrides: ``key=value`` strings, applied in order.
+
+        Returns:
+            The validated new configuration.
+
+        Raises:
+            UserError: A malformed item, an unknown key or a bad value, one line per problem.
+        """
+        items = list(overrides)
+        if not items:
+            return self
+        # Only what was set: re-validation recreates the defaults, so that a default which
+        # depends on another field (a client's empty listen) follows that field's new value.
+        data = self.model_dump(mode="python", exclude_unset=True)
+        # The full tree tells a section from a value where `data` leaves a default out.
+        full = self.model_dump(mode="python")
+        for item in items:
+            key, sep, text = item.partition("=")
+            parts = key.strip().split(".")
+            if not sep or not all(parts):
+                raise UserError(f"--set {item!r}: expected key=value, e.g. cycle.pushes=1")
+            try:
+                value = _parse_yaml(text)
+            except yaml.YAMLError as exc:
+                # The key only: the value may be a password.
+                raise UserError(f"--set {key}: not a YAML value: {_yaml_problem(exc)}") from None
+            node: dict[str, Any] = data
+            shape: Any = full
+            for depth, part in enumerate(parts[:-1]):
+                known = shape.get(part) if isinstance(shape, dict) else None
+                if known is not None and not isinstance(known, dict):
+                    where = ".".join(parts[: depth + 1])
+                    raise UserError(f"--set {key}: {where} is a value, not a section")
+                child = node.get(part)
+                if not isinstance(child, dict):
+                    child = node[part] = {}
+                node, shape = child, known
+            node[parts[-1]] = value
+        return _validate(DaemonConfig, data, "--set")
+
+    def driver_node(self, kind: str) -> DriverNodeConfig:
+        """The configuration of the remote node that serves one device kind.
+
+        Raises:
+            UserError: `kind` is not a device kind, or its driver is embedded in the daemon.
+        """
+        entry = self.drivers.entry(kind)
+        if entry.node != "remote" or self.node_zenoh is None:
+            raise UserError(
+                f"drivers.{kind}.node is {entry.node!r}: the daemon runs that driver itself; "
+                "set it to remote to serve it from its own process"
+            )
+        return DriverNodeConfig.model_validate(
+            {
+                "cell": self.cell,
+                "kind": kind,
+                "driver": entry,
+                "zenoh": self.node_zenoh,
+                "simulation": self.simulation,
+                "timeouts": self.timeouts,
+            }
+        )
+
+
+class DriverNodeConfig(_Model):
+    """One remote driver node: the pieces of a `DaemonConfig` that its process needs."""
+
+    cell: str = Field(pattern=_CELL)
+    """Cell name, as in the daemon's configuration."""
+    kind: DriverKind
+    """The device kind this node serves."""
+    driver: DriverEntry
+    """The kind's entry of `DaemonConfig.drivers`."""
+    zenoh: ZenohSettings
+    """The node's Zenoh session (`DaemonConfig.node_zenoh`)."""
+    simulation: SimulationConfig
+    """The simulated cell, for a mock backend (a remote mock simulates a cell of its own)."""
+    timeouts: TimeoutsConfig
+    """Bounds on waits, s."""
+
+
+# --- loading -------------------------------------------------------------------------------
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):  # type: ignore[misc]
+    """A safe YAML loader that rejects a key given twice (PyYAML keeps the last silently)."""
+
+
+def _construct_unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode) -> dict[Any, Any]:
+    loader.flatten_mapping(node)
+    seen: set[Hashable] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if isinstance(key, Hashable):
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while reading a mapping",
+                    node.start_mark,
+                    f"duplicate key {key!r}",
+                    key_node.start_mark,
+                )
+            seen.add(key)
+    mapping: dict[Any, Any] = loader.construct_mapping(node, deep=True)
+    return mapping
+
+
+_UniqueKeyLoader.add_constructor(
+    yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique_mapping
+)
+
+
+def _parse_yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_UniqueKeyLoader)
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    if isinstance(exc, yaml.MarkedYAMLError):
+        mark = exc.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        return f"{where}{exc.problem or exc.context}"
+    return str(exc)
+
+
+def _location(loc: tuple[int | str, ...]) -> str:
+    text = ""
+    for part in loc:
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
+    return text
+
+
+def _problems(exc: ValidationError) -> list[str]:
+    """One ``place: problem`` line per validation error."""
+    lines = []
+    for error in exc.errors(include_url=False):
+        place = _location(error["loc"])
+        kind = error["type"]
+        if kind == "extra_forbidden":
+            problem = "unknown key"
+        elif kind == "missing":
+            problem = "missing (required)"
+        else:
+            problem = error["msg"].removeprefix("Value error, ")
+            secret = bool(error["loc"]) and error["loc"][-1] == "password"
+            if error["loc"] and not secret and not isinstance(error["input"], dict | list):
+                problem += f" (got {error['input']!r})"
+        # A whole-file rule (pydantic's empty location) names its keys in its own message.
+        lines.append(f"{place}: {problem}" if error["loc"] else problem)
+    return lines
+
+
+def _validate(model: type[_M], data: Any, source: str, base_dir: Path | None = None) -> _M:
+    try:
+        return model.model_validate(data, context={"base_dir": base_dir})
+    except ValidationError as exc:
+        raise UserError("\n".join(f"{source}: {line}" for line in _problems(exc))) from None
+
+
+def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
+    """Read and validate a daemon configuration file.
+
+    Args:
+        path: A YAML file in the format of ``deploy/clutterscope.yaml``.
+
+    Returns:
+        The validated configuration; a relative `zenoh.config_file` is made absolute against
+        the file's folder.
+
+    Raises:
+        UserError: The file cannot be read, is not YAML, or does not validate; the message has
+            one line per problem, each starting with the file's name.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise UserError(f"cannot read the configuration {path}: {exc.strerror or exc}") from None
+    try:
+        data = _parse_yaml(text)
+    except yaml.YAMLError as exc:
+        raise UserError(f"{path}: not valid YAML: {_yaml_problem(exc)}") from None
+    if not isinstance(data, dict):
+        found = "nothing" if data is None else type(data).__name__
+        raise UserError(
+            f"{path}: expected a mapping of settings (cell:, drivers:, ...), got {found}"
+        )
+    return _validate(DaemonConfig, data, str(path), path.resolve().parent)
+
+
+def load_driver_node_config(path: str | os.PathLike[str], kind: str) -> DriverNodeConfig:
+    """Read the cell's configuration file and take out what one remote driver node needs.
+
+    Args:
+        path: The cell's YAML file (the daemon's format; `node_zenoh` and a ``node: remote``
+            entry for `kind` are required).
+        kind: The device kind the node serves.
+
+    Raises:
+        UserError: As `load_config`, or the kind is unknown or its driver is embedded.
+    """
+    return load_config(path).driver_node(kind)
+
+
+def default_config() -> DaemonConfig:
+    """The embedded simulated cell: every driver mock and embedded, Zenoh on loopback only.
+
+    The session is a peer with multicast scouting off that listens on ``tcp/127.0.0.1:0``,
+    a port the system picks, so that several daemons (and tests) can run side by side; other
+    processes that must reach the daemon need a file with a fixed port.
+    """
+    return DaemonConfig(
+        cell="sim-cell",
+        zenoh=ZenohSettings(mode="peer", listen=["tcp/127.0.0.1:0"], multicast_scouting=False),
+        drivers=_default_drivers(),
+    )
+
+
+# --- zenoh ---------------------------------------------------------------------------------
+
+
+def resolve_zenoh_paths(config: zenoh.Config, base_dir: Path) -> None:
+    """Make the relative file paths inside a Zenoh config absolute against `base_dir`.
+
+    Covers the users file of ``transport/auth/usrpwd`` and the TLS files (`ZENOH_PATH_KEYS`).
+
+    Args:
+        config: The config to edit in place.
+        base_dir: The folder of the JSON5 file the config was read from.
+    """
+    for key in ZENOH_PATH_KEYS:
+        value = json.loads(config.get_json(key))
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            config.insert_json5(key, json.dumps(str(base_dir / value)))
+
+
+def read_zenoh_file(path: Path) -> zenoh.Config:
+    """Read a Zenoh JSON5 file, with its relative file paths resolved against its folder.
+
+    Raises:
+        UserError: The file is missing or Zenoh rejects it.
+    """
+    if not path.is_file():
+        raise UserError(f"Zenoh config file {path} does not exist")
+    try:
+        config = zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        raise UserError(f"Zenoh rejects {path}: {_zenoh_message(exc)}") from None
+    resolve_zenoh_paths(config, path.resolve().parent)
+    return config
+
+
+def _zenoh_message(exc: BaseException) -> str:
+    # Zenoh appends the Rust source location ("... at /root/.cargo/...rs:86."); drop it.
+    return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc)).strip()
+
+
+def zenoh_config(
+    settings: ZenohSettings, *, environ: Mapping[str, str] | None = None
+) -> zenoh.Config:
+    """Build the `zenoh.Config` of a session from its settings.
+
+    `config_file` is read first (relative paths inside it resolved against its folder); then
+    mode, listen and connect endpoints, multicast scouting and the usrpwd credentials are
+    inserted over it.
+
+    Args:
+        settings: The session's settings.
+        environ: Where `password_env` is looked up; `os.environ` by default.
+
+    Returns:
+        A config ready for `zenoh.open`.
+
+    Raises:
+        UserError: The config file is missing or invalid, the password variable is unset, or
+            Zenoh rejects a value.
+    """
+    config = (
+        zenoh.Config() if settings.config_file is None else read_zenoh_file(settings.config_file)
+    )
+    values: list[tuple[str, Any]] = [
+        ("mode", settings.mode),
+        ("listen/endpoints", settings.listen),
+        ("connect/endpoints", settings.connect),
+        ("scouting/multicast/enabled", settings.multicast_scouting),
+    ]
+    if settings.user is not None:
+        values += [
+            ("transport/auth/usrpwd/user", settings.user),
+            ("transport/auth/usrpwd/password", settings.resolved_password(environ)),
+        ]
+    for key, value in values:
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as exc:
+            shown = "***" if key.endswith("password") else json.dumps(value)
+            raise UserError(f"Zenoh rejects {key} = {shown}: {_zenoh_message(exc)}") from None
+    return config

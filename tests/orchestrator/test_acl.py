@@ -1,0 +1,391 @@
+"""The deployed router's authentication and access control, with real Zenoh sessions on loopback.
+
+The router runs `deploy/zenoh-router.json5` as deployed, copied to a temporary folder with a
+users file next to it (its relative `dictionary_file` then names that file); only the listen
+endpoints change: one tcp endpoint on a free loopback port, no TLS endpoint.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import shutil
+import socket
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from clutterscope.orchestrator._config import ZenohSettings, zenoh_config
+from clutterscope.orchestrator._errors import UserError
+from clutterscope.orchestrator._router import open_router, router_config, run_router
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
+CELL = "clutterscope/test"
+USERS = {
+    "daemon": "daemon-pw",
+    "driver": "driver-pw",
+    "operator": "operator-pw",
+    "viewer": "viewer-pw",
+}
+VERBS = ("start", "pause", "resume", "stop", "abort", "estop", "reset")
+TIMEOUT = 1.0
+"""Seconds a test query waits for replies; a denied query comes back empty."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def _copy_router_config(folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    config = folder / "zenoh-router.json5"
+    shutil.copy(DEPLOY / "zenoh-router.json5", config)
+    (folder / "users.txt").write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
+    return config
+
+
+def _replies(session: zenoh.Session, key: str, **options: object) -> list[str]:
+    return [r.ok.payload.to_string() for r in session.get(key, timeout=TIMEOUT, **options) if r.ok]
+
+
+def _eventually(check: Callable[[], bool], what: str) -> None:
+    """Wait for routes to propagate: a declaration reaches the router asynchronously."""
+    deadline = time.monotonic() + 10.0
+    while not check():
+        if time.monotonic() > deadline:
+            pytest.fail(f"never happened: {what}")
+        time.sleep(0.05)
+
+
+def _answer(name: str) -> Callable[[zenoh.Query], None]:
+    def reply(query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps({"by": name, "key": str(query.key_expr)}))
+
+    return reply
+
+
+def _by(replies: list[str]) -> list[str]:
+    return [json.loads(r)["by"] for r in replies]
+
+
+@dataclass
+class Cell:
+    """A router from the deploy config and the clients connected to it."""
+
+    port: int
+    sessions: list[zenoh.Session] = field(default_factory=list)
+    declared: list[object] = field(default_factory=list)
+
+    def settings(self, user: str, password: str | None = None) -> ZenohSettings:
+        return ZenohSettings(
+            mode="client",
+            connect=[f"tcp/127.0.0.1:{self.port}"],
+            user=user,
+            password=USERS[user] if password is None else password,
+        )
+
+    def client(self, user: str, password: str | None = None) -> zenoh.Session:
+        session = zenoh.open(zenoh_config(self.settings(user, password)))
+        self.sessions.append(session)
+        return session
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
+    config = _copy_router_config(tmp_path_factory.mktemp("router"))
+    port = _free_port()
+    router = open_router(config, listen=[f"tcp/127.0.0.1:{port}"])
+    cell = Cell(port)
+    try:
+        daemon = cell.client("daemon")
+        cell.declared += [
+            daemon.declare_queryable(f"{CELL}/orchestrator/rpc/**", _answer("daemon")),
+            daemon.declare_queryable(f"{CELL}/orchestrator/health", _answer("daemon")),
+            daemon.declare_queryable(f"{CELL}/orchestrator/state", _answer("daemon")),
+        ]
+        driver = cell.client("driver")
+        cell.declared += [
+            driver.declare_queryable(f"{CELL}/lamp/rpc/**", _answer("lamp")),
+            driver.declare_queryable(f"{CELL}/lamp/state", _answer("lamp")),
+        ]
+        _eventually(lambda: bool(_replies(daemon, f"{CELL}/lamp/rpc/status")), "driver rpc up")
+        yield cell
+    finally:
+        for session in reversed(cell.sessions):
+            session.close()
+        router.close()
+
+
+@pytest.fixture(scope="module")
+def operator(cell: Cell) -> zenoh.Session:
+    session = cell.client("operator")
+    _eventually(lambda: bool(_replies(session, f"{CELL}/orchestrator/health")), "health up")
+    return session
+
+
+@pytest.fixture(scope="module")
+def viewer(cell: Cell) -> zenoh.Session:
+    session = cell.client("viewer")
+    _eventually(lambda: bool(_replies(session, f"{CELL}/orchestrator/health")), "health up")
+    return session
+
+
+@pytest.fixture(scope="module")
+def daemon(cell: Cell) -> zenoh.Session:
+    return cell.sessions[0]
+
+
+@pytest.fixture(scope="module")
+def driver(cell: Cell) -> zenoh.Session:
+    return cell.sessions[1]
+
+
+@pytest.fixture(scope="module")
+def other_driver(cell: Cell) -> zenoh.Session:
+    """A second driver session: the fixture's driver answers its own queries locally."""
+    return cell.client("driver")
+
+
+# --- the deployed file --------------------------------------------------------------------
+
+
+def test_the_deployed_router_denies_by_default_and_listens_on_loopback_and_tls() -> None:
+    config = router_config(DEPLOY / "zenoh-router.json5")
+    acl = json.loads(config.get_json("access_control"))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert json.loads(config.get_json("listen/endpoints")) == [
+        "tcp/127.0.0.1:7447",
+        "tls/0.0.0.0:7448",
+    ]
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    tls = json.loads(config.get_json("transport/link/tls"))
+    assert tls["root_ca_certificate"] == str(DEPLOY / "tls/ca.pem")
+    assert tls["listen_certificate"] == str(DEPLOY / "tls/router.pem")
+    assert tls["listen_private_key"] == str(DEPLOY / "tls/router-key.pem")
+
+
+def test_the_users_file_is_found_next_to_the_router_config(tmp_path: Path) -> None:
+    config = router_config(_copy_router_config(tmp_path / "etc"))
+    dictionary = json.loads(config.get_json("transport/auth/usrpwd/dictionary_file"))
+    assert dictionary == str(tmp_path / "etc" / "users.txt")
+
+
+def test_a_config_that_is_not_a_router_is_refused(tmp_path: Path) -> None:
+    peer = tmp_path / "peer.json5"
+    peer.write_text('{ mode: "peer" }')
+    with pytest.raises(UserError, match='a router config says mode: "router"'):
+        router_config(peer)
+
+
+async def test_run_router_serves_until_stopped(tmp_path: Path) -> None:
+    config = _copy_router_config(tmp_path / "etc")
+    port = _free_port()
+    stop = asyncio.Event()
+    router = asyncio.create_task(run_router(config, stop=stop, listen=[f"tcp/127.0.0.1:{port}"]))
+    settings = Cell(port).settings("viewer")
+
+    def connect() -> None:
+        # The router opens in a worker thread: retry until it accepts the client.
+        deadline = time.monotonic() + 10.0
+        while True:
+            try:
+                zenoh.open(zenoh_config(settings)).close()
+                return
+            except zenoh.ZError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
+
+    await asyncio.to_thread(connect)
+    assert not router.done()
+    stop.set()
+    await router
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(zenoh_config(settings)).close()
+
+
+# --- authentication -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("user", "password"), [("operator", "wrong"), ("intruder", "operator-pw")])
+def test_a_wrong_password_or_unknown_user_cannot_open_a_session(
+    cell: Cell, user: str, password: str
+) -> None:
+    settings = cell.settings("operator", password).model_copy(update={"user": user})
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(zenoh_config(settings)).close()
+
+
+# --- the orchestrator's keys --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_a_cycle_verb_answers_an_operator(operator: zenoh.Session, verb: str) -> None:
+    replies = _replies(operator, f"{CELL}/orchestrator/rpc/{verb}")
+    assert [json.loads(r) for r in replies] == [
+        {"by": "daemon", "key": f"{CELL}/orchestrator/rpc/{verb}"}
+    ]
+
+
+@pytest.mark.parametrize("verb", VERBS)
+def test_a_cycle_verb_gets_no_reply_for_a_viewer_or_a_driver(
+    viewer: zenoh.Session, other_driver: zenoh.Session, verb: str
+) -> None:
+    assert _replies(viewer, f"{CELL}/orchestrator/rpc/{verb}") == []
+    assert _replies(other_driver, f"{CELL}/orchestrator/rpc/{verb}") == []
+
+
+@pytest.mark.parametrize("key", ["orchestrator/rpc/status", "orchestrator/rpc/job"])
+def test_a_viewer_may_ask_for_status_and_jobs(viewer: zenoh.Session, key: str) -> None:
+    assert _by(_replies(viewer, f"{CELL}/{key}")) == ["daemon"]
+
+
+def test_a_viewer_may_read_any_components_state(viewer: zenoh.Session) -> None:
+    assert _by(_replies(viewer, f"{CELL}/orchestrator/state")) == ["daemon"]
+    assert _by(_replies(viewer, f"{CELL}/lamp/state")) == ["lamp"]
+
+
+def test_a_query_wider_than_the_rules_is_denied(viewer: zenoh.Session) -> None:
+    # rpc/** covers verbs the viewer may not use, so the rule for rpc/status does not match.
+    assert _replies(viewer, f"{CELL}/orchestrator/rpc/**") == []
+    assert _replies(viewer, f"{CELL}/orchestrator/rpc/status") != []
+
+
+@pytest.mark.parametrize("user", list(USERS))
+def test_the_health_key_answers_every_user(cell: Cell, user: str) -> None:
+    session = cell.client(user)
+    _eventually(lambda: bool(_replies(session, f"{CELL}/orchestrator/health")), f"{user} health")
+    assert _by(_replies(session, f"{CELL}/orchestrator/health")) == ["daemon"]
+
+
+def test_only_the_daemon_answers_the_orchestrators_keys(
+    cell: Cell, operator: zenoh.Session, daemon: zenoh.Session
+) -> None:
+    impostor = cell.client("driver")
+    spoof = impostor.declare_queryable(f"{CELL}/orchestrator/rpc/start", _answer("impostor"))
+    # A later declaration on the same link that is allowed: once it answers, the router has
+    # handled the spoofed one before it.
+    marker = impostor.declare_queryable(f"{CELL}/rail/rpc/marker", _answer("rail"))
+    _eventually(lambda: bool(_replies(daemon, f"{CELL}/rail/rpc/marker")), "marker up")
+    replies = _replies(
+        operator,
+        f"{CELL}/orchestrator/rpc/start",
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    assert _by(replies) == ["daemon"]
+    spoof.undeclare()
+    marker.undeclare()
+
+
+# --- the drivers' keys --------------------------------------------------------------------
+
+
+def test_only_the_daemon_may_query_a_drivers_rpc(
+    daemon: zenoh.Session,
+    operator: zenoh.Session,
+    viewer: zenoh.Session,
+    other_driver: zenoh.Session,
+) -> None:
+    key = f"{CELL}/lamp/rpc/on"
+    assert _by(_replies(daemon, key)) == ["lamp"]
+    assert _replies(operator, key) == []
+    assert _replies(viewer, key) == []
+    assert _replies(other_driver, key) == []
+
+
+def test_driver_publications_reach_viewers_but_not_for_the_orchestrator(
+    cell: Cell, viewer: zenoh.Session, driver: zenoh.Session
+) -> None:
+    received: list[tuple[str, str]] = []
+    marker = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        received.append((str(sample.key_expr), sample.payload.to_string()))
+        if sample.payload.to_string() == "marker":
+            marker.set()
+
+    subscriber = viewer.declare_subscriber(f"{CELL}/*/events", on_sample)
+    try:
+        # The spoof and the marker leave one session over one link, in this order: when the
+        # marker has arrived, an allowed spoof would have arrived before it.
+        def publish() -> bool:
+            driver.put(f"{CELL}/orchestrator/events", "spoof")
+            driver.put(f"{CELL}/lamp/events", "marker")
+            return marker.wait(0.1)
+
+        _eventually(publish, "the viewer hears the lamp's events")
+        assert (f"{CELL}/lamp/events", "marker") in received
+        assert all(payload != "spoof" for _, payload in received)
+    finally:
+        subscriber.undeclare()
+
+
+# --- TLS ----------------------------------------------------------------------------------
+
+
+def _readme_test_ca_commands() -> str:
+    readme = (DEPLOY / "README.md").read_text()
+    match = re.search(r"<!-- tls-test-ca -->\s*```sh\n(.*?)```", readme, re.DOTALL)
+    assert match, "deploy/README.md lost its test-CA block"
+    return match.group(1)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
+def test_a_client_reaches_the_router_over_tls_with_the_readme_test_ca(tmp_path: Path) -> None:
+    folder = tmp_path / "etc"
+    config = _copy_router_config(folder)
+    shutil.copy(DEPLOY / "zenoh-client.json5", folder / "zenoh-client.json5")
+    (folder / "tls").mkdir()
+    subprocess.run(
+        ["bash", "-euc", _readme_test_ca_commands()],
+        cwd=folder / "tls",
+        check=True,
+        capture_output=True,
+    )
+    tcp, tls = _free_port(), _free_port()
+    router = open_router(config, listen=[f"tcp/127.0.0.1:{tcp}", f"tls/127.0.0.1:{tls}"])
+    sessions = []
+    try:
+        over_tls = ZenohSettings(
+            mode="client",
+            connect=[f"tls/localhost:{tls}"],
+            config_file=folder / "zenoh-client.json5",
+            user="daemon",
+            password=USERS["daemon"],
+        )
+        daemon = zenoh.open(zenoh_config(over_tls))
+        sessions.append(daemon)
+        health = daemon.declare_queryable(f"{CELL}/orchestrator/health", _answer("daemon"))
+        over_tcp = ZenohSettings(
+            mode="client",
+            connect=[f"tcp/127.0.0.1:{tcp}"],
+            user="viewer",
+            password=USERS["viewer"],
+        )
+        viewer = zenoh.open(zenoh_config(over_tcp))
+        sessions.append(viewer)
+        _eventually(
+            lambda: bool(_replies(viewer, f"{CELL}/orchestrator/health")), "health over TLS"
+        )
+        # Without the CA the router's certificate is not trusted.
+        untrusted = over_tls.model_copy(update={"config_file": None})
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(zenoh_config(untrusted)).close()
+        health.undeclare()
+    finally:
+        for session in reversed(sessions):
+            session.close()
+        router.close()

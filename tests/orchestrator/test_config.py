@@ -1,0 +1,473 @@
+"""The daemon's configuration: the deploy samples, strict validation, overrides, Zenoh configs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import socket
+import threading
+from pathlib import Path
+from typing import Any, get_args
+
+import pytest
+import yaml
+import zenoh
+
+from clutterscope.orchestrator._config import (
+    DRIVER_KINDS,
+    DaemonConfig,
+    SafetyConfig,
+    ZenohSettings,
+    default_config,
+    load_config,
+    load_driver_node_config,
+    zenoh_config,
+)
+from clutterscope.orchestrator._errors import UserError
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
+SIM_SAMPLE = DEPLOY / "clutterscope.yaml"
+MULTIHOST_SAMPLE = DEPLOY / "cell-multihost.yaml"
+
+
+def _sample() -> dict[str, Any]:
+    data: dict[str, Any] = yaml.safe_load(SIM_SAMPLE.read_text())
+    return data
+
+
+def _write(tmp_path: Path, data: Any, name: str = "cell.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return path
+
+
+def _problems(exc: pytest.ExceptionInfo[UserError]) -> list[str]:
+    return str(exc.value).splitlines()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+# --- the samples --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sample", [SIM_SAMPLE, MULTIHOST_SAMPLE], ids=lambda p: p.name)
+def test_deploy_samples_validate(sample: Path) -> None:
+    config = load_config(sample)
+    assert set(DRIVER_KINDS) == set(type(config.drivers).model_fields)
+
+
+def test_simulated_cell_sample_is_all_mock_and_embedded_on_loopback() -> None:
+    config = load_config(SIM_SAMPLE)
+    for kind in DRIVER_KINDS:
+        entry = config.drivers.entry(kind)
+        assert (entry.backend, entry.node) == ("mock", "embedded")
+    assert config.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    assert not config.zenoh.multicast_scouting
+
+
+def test_multihost_sample_has_remote_drivers_and_credentials_from_the_environment() -> None:
+    config = load_config(MULTIHOST_SAMPLE)
+    assert config.zenoh.mode == "client"
+    assert config.zenoh.user == "daemon" and config.zenoh.password_env
+    assert config.zenoh.password is None
+    assert config.node_zenoh is not None and config.node_zenoh.user == "driver"
+    assert config.node_zenoh.password_env and config.node_zenoh.password is None
+    assert all(config.drivers.entry(kind).node == "remote" for kind in DRIVER_KINDS)
+    # The relative config_file is resolved against the YAML file's folder.
+    assert config.zenoh.config_file == DEPLOY / "zenoh-client.json5"
+
+
+def test_driver_kinds_are_the_drivers_device_kinds() -> None:
+    from clutterscope.drivers import DeviceKind
+
+    assert set(DRIVER_KINDS) == set(get_args(DeviceKind))
+
+
+def test_safety_settings_are_safety_envelope_fields_with_its_defaults() -> None:
+    from clutterscope.planners import SafetyEnvelope
+
+    envelope = {f.name: f.default for f in dataclasses.fields(SafetyEnvelope)}
+    for name, field in SafetyConfig.model_fields.items():
+        assert envelope[name] == field.default
+
+
+# --- strict validation --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "place",
+    [
+        "celll",
+        "zenoh.mod",
+        "drivers.lamp.backnd",
+        "drivers.laser",
+        "simulation.sead",
+        "cycle.pushs",
+        "safety.clearence",
+        "run_store.root",
+        "timeouts.requets",
+    ],
+)
+def test_an_unknown_key_is_rejected_naming_it(tmp_path: Path, place: str) -> None:
+    data = _sample()
+    *sections, key = place.split(".")
+    node = data
+    for section in sections:
+        node = node[section]
+    node[key] = 1
+    path = _write(tmp_path, data)
+    with pytest.raises(UserError) as exc:
+        load_config(path)
+    assert _problems(exc) == [f"{path}: {place}: unknown key"]
+
+
+@pytest.mark.parametrize("kind", DRIVER_KINDS)
+def test_every_driver_kind_is_required(tmp_path: Path, kind: str) -> None:
+    data = _sample()
+    del data["drivers"][kind]
+    path = _write(tmp_path, data)
+    with pytest.raises(UserError) as exc:
+        load_config(path)
+    assert _problems(exc) == [f"{path}: drivers.{kind}: missing (required)"]
+
+
+@pytest.mark.parametrize(
+    ("place", "value"),
+    [
+        ("cycle.pushes", -1),
+        ("cycle.targets", 0),
+        ("cycle.passes", 0),
+        ("cycle.registration", "sift"),
+        ("cycle.rescan", "partial"),
+        ("zenoh.mode", "pear"),
+        ("zenoh.listen", ["localhost:7447"]),
+        ("zenoh.password_env", "NOT A NAME"),
+        ("cell", "Cell One"),
+        ("cell", "a/b"),
+        ("safety.clearance", -0.01),
+        ("timeouts.request", 0),
+        ("timeouts.stage", float("inf")),
+        ("simulation.time_scale", -1.0),
+        ("simulation.seed", -1),
+        ("lamp_policy", "sometimes"),
+        ("drivers.arm.node", "elsewhere"),
+        ("drivers.arm.backend", "Not A Plugin"),
+    ],
+)
+def test_a_bad_value_is_rejected_naming_its_place(tmp_path: Path, place: str, value: Any) -> None:
+    data = _sample()
+    *sections, key = place.split(".")
+    node = data
+    for section in sections:
+        node = node[section]
+    node[key] = value
+    path = _write(tmp_path, data)
+    with pytest.raises(UserError) as exc:
+        load_config(path)
+    (line,) = _problems(exc)
+    assert line.startswith(f"{path}: {place}")
+
+
+def test_each_problem_is_one_line(tmp_path: Path) -> None:
+    data = _sample()
+    data["cycle"]["pushes"] = -1
+    data["drivers"]["lamp"]["backnd"] = "mock"
+    data["drivers"]["lamp"].pop("backend")
+    path = _write(tmp_path, data)
+    with pytest.raises(UserError) as exc:
+        load_config(path)
+    assert sorted(_problems(exc)) == sorted(
+        [
+            f"{path}: drivers.lamp.backend: missing (required)",
+            f"{path}: drivers.lamp.backnd: unknown key",
+            f"{path}: cycle.pushes: Input should be greater than or equal to 0 (got -1)",
+        ]
+    )
+
+
+def test_cell_and_drivers_are_required(tmp_path: Path) -> None:
+    path = _write(tmp_path, {"cycle": {"pushes": 1}})
+    with pytest.raises(UserError) as exc:
+        load_config(path)
+    assert _problems(exc) == [
+        f"{path}: cell: missing (required)",
+        f"{path}: drivers: missing (required)",
+    ]
+
+
+def test_a_remote_driver_needs_node_zenoh(tmp_path: Path) -> None:
+    data = _sample()
+    data["drivers"]["arm"]["node"] = "remote"
+    path = _write(tmp_path, data)
+    with pytest.raises(UserError, match=r"remote drivers \(arm\) need node_zenoh"):
+        load_config(path)
+
+
+@pytest.mark.parametrize(
+    ("zenoh_section", "problem"),
+    [
+        ({"user": "daemon"}, "needs a password or password_env"),
+        ({"password": "secret"}, "a password needs a user"),
+        ({"user": "u", "password": "p", "password_env": "P"}, "not both"),
+        ({"mode": "client", "connect": []}, "a client needs connect endpoints"),
+        ({"mode": "client", "listen": ["tcp/127.0.0.1:7447"], "connect": ["tcp/h:1"]}, "listen"),
+    ],
+)
+def test_inconsistent_zenoh_settings_are_rejected(
+    tmp_path: Path, zenoh_section: dict[str, Any], problem: str
+) -> None:
+    data = _sample()
+    data["zenoh"] = zenoh_section
+    path = _write(tmp_path, data)
+    with pytest.raises(UserError) as exc:
+        load_config(path)
+    (line,) = _problems(exc)
+    assert line.startswith(f"{path}: zenoh: ") and problem in line
+
+
+def test_a_client_listens_nowhere_by_default() -> None:
+    assert ZenohSettings(mode="client", connect=["tcp/127.0.0.1:7447"]).listen == []
+    assert ZenohSettings(mode="peer").listen == ["tcp/127.0.0.1:7447"]
+
+
+def test_a_password_is_never_shown(tmp_path: Path) -> None:
+    data = _sample()
+    data["zenoh"] = {"user": "daemon", "password": "hunter2"}
+    config = load_config(_write(tmp_path, data))
+    assert "hunter2" not in config.model_dump_json() and "hunter2" not in repr(config)
+    assert config.zenoh.resolved_password() == "hunter2"
+    data["zenoh"]["password"] = ["hunter2"]
+    with pytest.raises(UserError) as exc:
+        load_config(_write(tmp_path, data))
+    assert "zenoh.password" in str(exc.value) and "hunter2" not in str(exc.value)
+
+
+# --- file errors --------------------------------------------------------------------------
+
+
+def test_a_yaml_error_names_the_file_and_line(tmp_path: Path) -> None:
+    path = _write(tmp_path, "cell: sim-cell\ndrivers: [lamp\n")
+    with pytest.raises(UserError, match=rf"^{path}: not valid YAML: line 3, column 1: "):
+        load_config(path)
+
+
+def test_a_key_given_twice_is_rejected(tmp_path: Path) -> None:
+    path = _write(tmp_path, SIM_SAMPLE.read_text() + "\ncell: other-cell\n")
+    with pytest.raises(UserError, match=r"duplicate key 'cell'"):
+        load_config(path)
+
+
+@pytest.mark.parametrize("text", ["", "- a list\n", "just text\n"])
+def test_a_file_that_is_not_a_mapping_is_rejected(tmp_path: Path, text: str) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(UserError, match=rf"^{path}: expected a mapping"):
+        load_config(path)
+
+
+def test_a_missing_file_is_a_user_error(tmp_path: Path) -> None:
+    with pytest.raises(UserError, match=r"cannot read the configuration .*nothing\.yaml"):
+        load_config(tmp_path / "nothing.yaml")
+
+
+# --- defaults and overrides ---------------------------------------------------------------
+
+
+def test_default_config_is_the_embedded_simulated_cell_on_loopback() -> None:
+    config = default_config()
+    assert all(
+        (config.drivers.entry(k).backend, config.drivers.entry(k).node) == ("mock", "embedded")
+        for k in DRIVER_KINDS
+    )
+    assert config.zenoh.mode == "peer" and not config.zenoh.multicast_scouting
+    assert config.zenoh.listen == ["tcp/127.0.0.1:0"] and config.zenoh.connect == []
+    assert config.zenoh.user is None
+
+
+def test_overrides_set_dotted_keys_with_yaml_values() -> None:
+    base = default_config()
+    config = base.with_overrides(
+        [
+            "cycle.pushes=1",
+            "cycle.registration=homography",
+            "simulation.time_scale=2.5",
+            "zenoh.multicast_scouting=true",
+            "zenoh.connect=[tcp/127.0.0.1:7447]",
+            "drivers.arm.params.host=10.0.0.2",
+            "cycle.detector_params.n_clusters=4",
+            "cell=2024",
+        ]
+    )
+    assert config.cycle.pushes == 1 and config.cycle.registration == "homography"
+    assert config.simulation.time_scale == 2.5
+    assert config.zenoh.multicast_scouting and config.zenoh.connect == ["tcp/127.0.0.1:7447"]
+    assert config.drivers.arm.params == {"host": "10.0.0.2"}
+    assert config.cycle.detector_params == {"n_clusters": 4}
+    assert config.cell == "2024"
+    # The original is untouched (configurations are immutable).
+    assert base.cycle.pushes == 3 and base.drivers.arm.params == {}
+
+
+def test_a_later_override_wins_and_none_is_no_change() -> None:
+    base = default_config()
+    assert base.with_overrides([]) is base
+    assert base.with_overrides(["cycle.pushes=1", "cycle.pushes=2"]).cycle.pushes == 2
+
+
+def test_overriding_the_mode_to_client_follows_the_client_default() -> None:
+    loaded = load_config(SIM_SAMPLE)
+    # The sample sets listen explicitly, so a client must also drop it...
+    with pytest.raises(UserError, match="a client accepts no sessions"):
+        loaded.with_overrides(["zenoh.mode=client", "zenoh.connect=[tcp/10.0.0.5:7447]"])
+    config = loaded.with_overrides(
+        ["zenoh.mode=client", "zenoh.listen=[]", "zenoh.connect=[tcp/10.0.0.5:7447]"]
+    )
+    assert config.zenoh.listen == []
+    # ...while a listen left at its default follows the mode.
+    data = _sample()
+    del data["zenoh"]["listen"]
+    unset = DaemonConfig.model_validate(data)
+    client = unset.with_overrides(["zenoh.mode=client", "zenoh.connect=[tcp/10.0.0.5:7447]"])
+    assert client.zenoh.listen == []
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("cycle.pushs=1", "--set: cycle.pushs: unknown key"),
+        ("cylce.pushes=1", "--set: cylce: unknown key"),
+        ("drivers.laser.backend=mock", "--set: drivers.laser: unknown key"),
+        ("cycle.pushes=-1", "--set: cycle.pushes: Input should be greater than or equal to 0"),
+        ("cycle.pushes.value=1", "--set cycle.pushes.value: cycle.pushes is a value"),
+        ("cycle.pushes", "--set 'cycle.pushes': expected key=value"),
+        ("cycle..pushes=1", "--set 'cycle..pushes=1': expected key=value"),
+        ("zenoh.password=[unclosed", "--set zenoh.password: not a YAML value"),
+    ],
+)
+def test_a_bad_override_is_a_user_error(override: str, message: str) -> None:
+    with pytest.raises(UserError) as exc:
+        default_config().with_overrides([override])
+    assert str(exc.value).startswith(message)
+    assert "unclosed" not in str(exc.value)
+
+
+# --- driver nodes -------------------------------------------------------------------------
+
+
+def test_a_driver_node_takes_its_kind_entry_and_the_node_session() -> None:
+    node = load_driver_node_config(MULTIHOST_SAMPLE, "pushbroom")
+    daemon = load_config(MULTIHOST_SAMPLE)
+    assert node.kind == "pushbroom" and node.cell == daemon.cell
+    assert node.driver == daemon.drivers.pushbroom
+    assert node.zenoh == daemon.node_zenoh and node.zenoh.user == "driver"
+    assert node.simulation == daemon.simulation and node.timeouts == daemon.timeouts
+
+
+def test_a_driver_node_refuses_an_embedded_driver_and_an_unknown_kind() -> None:
+    with pytest.raises(UserError, match=r"drivers\.arm\.node is 'embedded'"):
+        load_driver_node_config(SIM_SAMPLE, "arm")
+    with pytest.raises(UserError, match=r"unknown driver kind 'laser'"):
+        load_driver_node_config(MULTIHOST_SAMPLE, "laser")
+
+
+# --- Zenoh configs ------------------------------------------------------------------------
+
+
+def _get(config: zenoh.Config, key: str) -> Any:
+    return json.loads(config.get_json(key))
+
+
+def test_zenoh_config_inserts_mode_endpoints_scouting_and_credentials() -> None:
+    settings = ZenohSettings(
+        mode="client",
+        connect=["tcp/10.0.0.5:7447"],
+        user="daemon",
+        password_env="CELL_PASSWORD",
+    )
+    config = zenoh_config(settings, environ={"CELL_PASSWORD": "s3cret"})
+    assert _get(config, "mode") == "client"
+    assert _get(config, "connect/endpoints") == ["tcp/10.0.0.5:7447"]
+    assert _get(config, "listen/endpoints") == []
+    assert _get(config, "scouting/multicast/enabled") is False
+    assert _get(config, "transport/auth/usrpwd/user") == "daemon"
+    assert _get(config, "transport/auth/usrpwd/password") == "s3cret"
+
+
+def test_zenoh_config_without_credentials_leaves_auth_unset() -> None:
+    config = zenoh_config(default_config().zenoh)
+    assert _get(config, "transport/auth/usrpwd/user") is None
+    assert _get(config, "listen/endpoints") == ["tcp/127.0.0.1:0"]
+
+
+def test_zenoh_config_needs_the_password_variable_set() -> None:
+    settings = ZenohSettings(user="daemon", password_env="CELL_PASSWORD")
+    with pytest.raises(UserError, match=r"\$CELL_PASSWORD, which is not set"):
+        zenoh_config(settings, environ={})
+
+
+def test_zenoh_config_reads_the_config_file_and_resolves_its_paths() -> None:
+    config = load_config(MULTIHOST_SAMPLE)
+    built = zenoh_config(config.zenoh, environ={"CLUTTERSCOPE_DAEMON_PASSWORD": "pw"})
+    assert _get(built, "transport/link/tls/root_ca_certificate") == str(DEPLOY / "tls/ca.pem")
+    # The YAML keys win over the file's.
+    assert _get(built, "connect/endpoints") == ["tls/cell-router.local:7448"]
+
+
+def test_a_relative_config_file_is_relative_to_the_yaml_folder(tmp_path: Path) -> None:
+    (tmp_path / "conf").mkdir()
+    (tmp_path / "conf" / "extra.json5").write_text("{ queries_default_timeout: 1234 }")
+    data = _sample()
+    data["zenoh"]["config_file"] = "extra.json5"
+    config = load_config(_write(tmp_path / "conf", data))
+    assert config.zenoh.config_file == tmp_path / "conf" / "extra.json5"
+    assert _get(zenoh_config(config.zenoh), "queries_default_timeout") == 1234
+
+
+def test_zenoh_config_reports_a_missing_or_invalid_file(tmp_path: Path) -> None:
+    with pytest.raises(UserError, match=r"does not exist"):
+        zenoh_config(ZenohSettings(config_file=tmp_path / "absent.json5"))
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ no_such_section: {} }")
+    with pytest.raises(UserError, match=r"Zenoh rejects .*bad\.json5"):
+        zenoh_config(ZenohSettings(config_file=bad))
+
+
+def test_the_default_config_opens_a_session_on_loopback() -> None:
+    session = zenoh.open(zenoh_config(default_config().zenoh))
+    try:
+        queryable = session.declare_queryable(
+            "clutterscope/sim-cell/orchestrator/health", lambda q: q.reply(q.key_expr, "ok")
+        )
+        replies = list(session.get("clutterscope/sim-cell/orchestrator/health", timeout=2.0))
+        assert [r.ok.payload.to_string() for r in replies if r.ok] == ["ok"]
+        queryable.undeclare()
+    finally:
+        session.close()
+
+
+def test_two_peers_from_settings_find_each_other_by_endpoint() -> None:
+    port = _free_port()
+    listening = ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])
+    connecting = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+    first = zenoh.open(zenoh_config(listening))
+    try:
+        received = threading.Event()
+        subscriber = first.declare_subscriber("clutterscope/t/lamp/state", lambda s: received.set())
+        second = zenoh.open(zenoh_config(connecting))
+        try:
+            # Declarations travel asynchronously: publish until the subscriber hears one.
+            for _ in range(50):
+                second.put("clutterscope/t/lamp/state", "on")
+                if received.wait(0.1):
+                    break
+            assert received.is_set()
+        finally:
+            second.close()
+        subscriber.undeclare()
+    finally:
+        first.close()
