@@ -12,7 +12,19 @@ import numpy.typing as npt
 from clutterscope.detectors import Priorities
 from clutterscope.planners import PushPlan
 
-__all__ = ["save_heatmap", "save_plans", "save_priorities", "save_stage_figures"]
+__all__ = [
+    "save_before_after",
+    "save_heatmap",
+    "save_image_panels",
+    "save_plans",
+    "save_priorities",
+    "save_push_overview",
+    "save_registration",
+    "save_roc_pr",
+    "save_stage_figures",
+    "save_timeline",
+    "save_tof_frame",
+]
 
 
 def save_heatmap(
@@ -159,6 +171,348 @@ def save_plans(plans: Sequence[PushPlan], rgb: npt.NDArray[np.uint8], path: Path
                       xytext=(5, -5), textcoords="offset points")  # fmt: skip
     axes.set_title("pushes: candidates (faint) and chosen (arrow)", fontsize=10)
     axes.set_axis_off()
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+# --- figures of the run report (orchestrator/_report.py) ---------------------------------
+
+
+def save_tof_frame(
+    rgb: npt.NDArray[np.uint8], depth: npt.NDArray[np.floating] | None, path: Path
+) -> Path:
+    """The ToF camera's RGB image and, when known, its depth map (0 = no return, grey)."""
+    import matplotlib
+
+    plt = _pyplot()
+    panels = 1 if depth is None else 2
+    figure, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.6), dpi=110, squeeze=False)
+    axes[0, 0].imshow(rgb)
+    axes[0, 0].set_title(f"ToF RGB ({rgb.shape[1]} x {rgb.shape[0]})", fontsize=10)
+    if depth is not None:
+        shown = np.ma.masked_less_equal(np.nan_to_num(depth.astype(np.float64)), 0.0)
+        cmap = matplotlib.colormaps["viridis_r"].with_extremes(bad="0.6")
+        image = axes[0, 1].imshow(shown, cmap=cmap)
+        figure.colorbar(image, ax=axes[0, 1], fraction=0.046, pad=0.04, label="depth, m")
+        axes[0, 1].set_title("ToF depth (grey: no return)", fontsize=10)
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def save_image_panels(
+    panels: Sequence[tuple[str, npt.NDArray[Any]]], path: Path, *, columns: int = 3
+) -> Path:
+    """Images side by side (RGB uint8 or float in 0..1), each with its title."""
+    plt = _pyplot()
+    if not panels:
+        raise ValueError("no images to draw")
+    columns = max(1, min(columns, len(panels)))
+    rows = -(-len(panels) // columns)
+    first = panels[0][1]
+    aspect = first.shape[0] / max(first.shape[1], 1)
+    width = 4.4
+    figure, axes = plt.subplots(
+        rows, columns, figsize=(width * columns, width * aspect * rows + 0.5 * rows),
+        dpi=110, squeeze=False,
+    )  # fmt: skip
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    for ax, (title, image) in zip(axes.ravel(), panels, strict=False):
+        ax.imshow(image)
+        ax.set_title(title, fontsize=9)
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def save_registration(
+    rgb: npt.NDArray[np.uint8],
+    footprints: Sequence[npt.NDArray[np.bool_]],
+    selection: npt.NDArray[np.integer],
+    path: Path,
+    *,
+    labels: Sequence[str],
+    errors: npt.NDArray[np.floating] | None = None,
+    error_title: str = "reprojection error against ground truth",
+) -> Path:
+    """The mosaic on the ToF image: each pass's footprint outlined, the seams between passes.
+
+    Args:
+        rgb: The ToF RGB image.
+        footprints: Per pass, (H, W) ToF pixels the pass covers.
+        selection: (H, W) pass supplying each ToF pixel (negative: none).
+        path: The PNG to write.
+        labels: One legend entry per pass.
+        errors: (H, W) reprojection error, px (NaN where unknown); adds a second panel.
+        error_title: Title of that panel.
+    """
+    import matplotlib
+    from matplotlib.lines import Line2D
+
+    plt = _pyplot()
+    panels = 1 if errors is None else 2
+    figure, axes = plt.subplots(1, panels, figsize=(6.0 * panels, 5.2), dpi=110, squeeze=False)
+    ax = axes[0, 0]
+    ax.imshow(rgb)
+    colours = matplotlib.colormaps["tab10"]
+    handles = []
+    for k, (covered, label) in enumerate(zip(footprints, labels, strict=True)):
+        colour = colours(k % 10)
+        if covered.any():
+            ax.contour(covered.astype(float), levels=[0.5], colors=[colour], linewidths=1.4)
+        handles.append(Line2D([], [], color=colour, linewidth=1.4, label=label))
+    selection = np.asarray(selection)
+    overlay = np.zeros((*selection.shape, 4))
+    for k in range(len(footprints)):
+        overlay[selection == k] = (*colours(k % 10)[:3], 0.22)
+    overlay[_seams(selection)] = (1.0, 1.0, 1.0, 0.8)
+    ax.imshow(overlay, interpolation="nearest")
+    handles.append(Line2D([], [], color="white", linewidth=2.0, label="seam between passes"))
+    legend = ax.legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.75)
+    legend.get_frame().set_facecolor("0.2")
+    for text in legend.get_texts():
+        text.set_color("white")
+    ax.set_title("pass footprints (outlines), the pass each pixel comes from (tint)", fontsize=10)
+    ax.set_axis_off()
+    if errors is not None:
+        ax = axes[0, 1]
+        finite = errors[np.isfinite(errors)]
+        high = float(np.percentile(finite, 99.0)) if finite.size else 1.0
+        cmap = matplotlib.colormaps["magma"].with_extremes(bad="0.6")
+        image = ax.imshow(np.ma.masked_invalid(errors), cmap=cmap, vmin=0.0, vmax=max(high, 1e-3))
+        figure.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label="px (scale to 99th pct)")
+        ax.set_title(error_title, fontsize=10)
+        ax.set_axis_off()
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def _seams(selection: npt.NDArray[np.integer]) -> npt.NDArray[np.bool_]:
+    """Pixels whose right or lower neighbour is supplied by another pass (both covered)."""
+    seams = np.zeros(selection.shape, dtype=bool)
+    left, right = selection[:, :-1], selection[:, 1:]
+    seams[:, :-1] |= (left != right) & (left >= 0) & (right >= 0)
+    upper, lower = selection[:-1, :], selection[1:, :]
+    seams[:-1, :] |= (upper != lower) & (upper >= 0) & (lower >= 0)
+    return seams
+
+
+def save_push_overview(
+    rgb: npt.NDArray[np.uint8],
+    path: Path,
+    *,
+    plans: Sequence[dict[str, Any]],
+    priority: npt.NDArray[np.floating] | None = None,
+    targets: Sequence[dict[str, Any]] = (),
+) -> Path:
+    """Priority regions with the pushes planned for them, from `plans.json` entries.
+
+    Every candidate ray (`candidate_directions_deg`) is drawn faint from the target's
+    centroid, dotted where its volume is null (the push leaves the image); the chosen push is
+    an arrow from `start_px` to `end_px`, its start a circle and its end a square: green when
+    safe and planned, orange when refused with a path, red for a target with no path.
+
+    Args:
+        rgb: The colour image the pixel coordinates refer to.
+        path: The PNG to write.
+        plans: Plan dictionaries as `clutterscope plan` writes them.
+        priority: (H, W) superpixel priority image; drawn over the image where positive.
+        targets: Target dictionaries (`polygon_px`, `centroid_px`) from detect's result.json.
+    """
+    from matplotlib.lines import Line2D
+
+    plt = _pyplot()
+    figure, axes = plt.subplots(figsize=(7.5, 6.4), dpi=110)
+    axes.imshow(rgb)
+    height, width = rgb.shape[:2]
+    if priority is not None:
+        relative = np.nan_to_num(np.asarray(priority, dtype=np.float64))
+        top = float(relative.max()) if relative.size else 0.0
+        if top > 0:
+            # Relative to the best region, and only regions above 2 % of it: the priority
+            # spans orders of magnitude, and a faint wash over every superpixel hides the pile.
+            relative = relative / top
+            shown = np.ma.masked_less(relative, 0.02)
+            overlay = axes.imshow(shown, cmap="inferno", alpha=0.55, vmin=0.0, vmax=1.0)
+            figure.colorbar(overlay, ax=axes, fraction=0.046, pad=0.04,
+                            label="priority (paper 8.2), relative to the highest")  # fmt: skip
+    for target in targets:
+        polygon = np.asarray(target.get("polygon_px") or [], dtype=float).reshape(-1, 2)
+        if len(polygon) >= 2:
+            closed = np.vstack([polygon, polygon[:1]])
+            axes.plot(closed[:, 0], closed[:, 1], color="cyan", linewidth=1.0)
+    lengths = [
+        float(np.hypot(*np.subtract(p["end_px"], p["centroid_px"])))
+        for p in plans
+        if p.get("end_px") is not None and p.get("centroid_px") is not None
+    ]
+    # Rays at half the push length: long enough to read the direction, short enough to
+    # leave the chosen push visible.
+    ray_length = 0.5 * (float(np.median(lengths)) if lengths else 0.16 * max(height, width))
+    for rank, plan in enumerate(plans, start=1):
+        if plan.get("centroid_px") is None:
+            continue
+        u, v = (float(c) for c in plan["centroid_px"])
+        volumes = list(plan.get("candidate_volumes_m3") or [])
+        for index, angle_deg in enumerate(plan.get("candidate_directions_deg") or []):
+            angle = np.radians(float(angle_deg))
+            leaves = index < len(volumes) and volumes[index] is None
+            axes.plot([u, u + ray_length * np.cos(angle)], [v, v + ray_length * np.sin(angle)],
+                      color="white", alpha=0.5, linewidth=0.7,
+                      linestyle=":" if leaves else "-")  # fmt: skip
+        planned = plan.get("status") == "ok" and bool(plan.get("safe"))
+        start, end = plan.get("start_px"), plan.get("end_px")
+        colour = "lime" if planned else ("orange" if start is not None else "red")
+        if start is not None and end is not None:
+            (u0, v0), (u1, v1) = start, end
+            axes.annotate("", xy=(u1, v1), xytext=(u0, v0),
+                          arrowprops={"arrowstyle": "-|>", "color": colour, "lw": 2.4})  # fmt: skip
+            axes.plot(u0, v0, marker="o", markersize=7, color=colour, markeredgecolor="black")
+            axes.plot(u1, v1, marker="s", markersize=6, color=colour, markeredgecolor="black")
+        axes.plot(u, v, marker="+", color=colour, markersize=9, markeredgewidth=1.5)
+        label = f"{rank}" if planned else f"{rank}: {plan.get('status', '?')}"
+        axes.annotate(label, (u, v), color=colour, fontsize=8, fontweight="bold",
+                      xytext=(6, -6), textcoords="offset points")  # fmt: skip
+    handles = [
+        Line2D([], [], color="white", alpha=0.6, linewidth=0.8, label="candidate rays"),
+        Line2D([], [], color="lime", linewidth=2.4, label="chosen push (safe)"),
+        Line2D([], [], color="orange", linewidth=2.4, label="chosen push (refused)"),
+        Line2D([], [], color="0.8", marker="o", linestyle="", label="start"),
+        Line2D([], [], color="0.8", marker="s", linestyle="", label="end"),
+    ]
+    legend = axes.legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.75)
+    legend.get_frame().set_facecolor("0.2")
+    for text in legend.get_texts():
+        text.set_color("white")
+    axes.set_xlim(-0.5, width - 0.5)
+    axes.set_ylim(height - 0.5, -0.5)
+    axes.set_title(f"priority regions and pushes ({len(plans)} targets)", fontsize=10)
+    axes.set_axis_off()
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def save_before_after(
+    before: npt.NDArray[np.uint8],
+    after: npt.NDArray[np.uint8],
+    path: Path,
+    *,
+    titles: tuple[str, str] = ("before", "after"),
+    masks: tuple[npt.NDArray[np.bool_] | None, npt.NDArray[np.bool_] | None] = (None, None),
+) -> Path:
+    """Two images side by side, the visible anomaly (ground truth) outlined where known."""
+    plt = _pyplot()
+    aspect = before.shape[0] / max(before.shape[1], 1)
+    figure, axes = plt.subplots(1, 2, figsize=(10.0, 5.0 * aspect + 0.6), dpi=110)
+    for ax, image, title, mask in zip(axes, (before, after), titles, masks, strict=True):
+        ax.imshow(image)
+        if mask is not None and mask.any():
+            ax.contour(mask.astype(float), levels=[0.5], colors="cyan", linewidths=0.9)
+        ax.set_title(title, fontsize=10)
+        ax.set_axis_off()
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def save_roc_pr(scores: npt.NDArray[np.floating], truth: npt.NDArray[np.bool_], path: Path) -> Path:
+    """ROC and precision-recall curves of `scores` against `truth` over the finite scores.
+
+    The areas (ROC AUC and average precision, as `detection_metrics` computes them) are in
+    the legends; the diagonal and the anomaly prevalence are the chance levels.
+
+    Raises:
+        ValueError: If the shapes differ, or the scored pixels hold only one class.
+    """
+    from sklearn.metrics import precision_recall_curve, roc_curve
+
+    from clutterscope.detectors import detection_metrics
+
+    metrics = detection_metrics(scores, truth)
+    scored = np.isfinite(scores)
+    y_true, y_score = truth[scored], scores[scored]
+    fpr, tpr, _ = roc_curve(y_true, y_score)
+    precision, recall, _ = precision_recall_curve(y_true, y_score)
+    plt = _pyplot()
+    figure, (roc_ax, pr_ax) = plt.subplots(1, 2, figsize=(10.0, 4.4), dpi=110)
+    roc_ax.plot(fpr, tpr, color="tab:blue", linewidth=1.6,
+                label=f"AUC ROC = {metrics.auc_roc:.4f}")  # fmt: skip
+    roc_ax.plot([0, 1], [0, 1], color="0.6", linestyle="--", linewidth=0.8, label="chance")
+    roc_ax.set_xlabel("false positive rate")
+    roc_ax.set_ylabel("true positive rate")
+    roc_ax.set_title("ROC", fontsize=10)
+    prevalence = metrics.n_anomalous / max(metrics.n_pixels, 1)
+    pr_ax.step(recall, precision, where="post", color="tab:orange", linewidth=1.6,
+               label=f"AUC PR (AP) = {metrics.auc_pr:.4f}")  # fmt: skip
+    pr_ax.axhline(prevalence, color="0.6", linestyle="--", linewidth=0.8,
+                  label=f"chance ({prevalence:.3f})")  # fmt: skip
+    pr_ax.set_xlabel("recall")
+    pr_ax.set_ylabel("precision")
+    pr_ax.set_title("precision-recall", fontsize=10)
+    for ax in (roc_ax, pr_ax):
+        ax.set_xlim(0.0, 1.0)
+        ax.set_ylim(0.0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right" if ax is roc_ax else "lower left", fontsize=8)
+    figure.suptitle(
+        f"{metrics.n_anomalous} anomalous of {metrics.n_pixels} scored pixels", fontsize=9
+    )
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+_STATE_COLOURS = {"FAULTED": "tab:red", "ESTOPPED": "darkred", "PAUSED": "0.6", "IDLE": "0.8"}
+
+
+def save_timeline(spans: Sequence[tuple[str, float, float]], path: Path) -> Path:
+    """A horizontal bar chart of cycle states over time: one row per state.
+
+    Args:
+        spans: (state, start, duration) in seconds since the run began, in time order.
+        path: The PNG to write.
+    """
+    import matplotlib
+
+    plt = _pyplot()
+    if not spans:
+        raise ValueError("no state spans to draw")
+    states = list(dict.fromkeys(state for state, _, _ in spans))
+    # Red is kept for the fault states; the others take the non-red colours of tab10.
+    palette = [matplotlib.colormaps["tab10"](i) for i in (0, 1, 2, 4, 5, 6, 8, 9)]
+    total = max(start + duration for _, start, duration in spans)
+    figure, axes = plt.subplots(figsize=(10.0, 0.9 + 0.38 * len(states)), dpi=110)
+    for state, start, duration in spans:
+        row = states.index(state)
+        colour = _STATE_COLOURS.get(state, palette[row % len(palette)])
+        # A zero-length state (the last one, or an instant hop) still gets a visible tick.
+        width = max(duration, total * 0.003)
+        axes.barh(row, width, left=start, height=0.6, color=colour, edgecolor="0.25", lw=0.5)
+        if duration >= total * 0.08:
+            axes.text(start + duration / 2, row, f"{duration:.1f} s", ha="center",
+                      va="center", fontsize=7)  # fmt: skip
+        else:
+            axes.text(start + width + total * 0.005, row, f"{duration:.1f} s", ha="left",
+                      va="center", fontsize=7)  # fmt: skip
+    axes.set_yticks(range(len(states)), states, fontsize=8)
+    axes.invert_yaxis()
+    axes.set_xlabel("seconds since the run started")
+    axes.set_xlim(0.0, max(total, 1e-3) * 1.06)
+    axes.grid(axis="x", alpha=0.3)
+    axes.set_title("cycle states over time", fontsize=10)
     figure.tight_layout()
     figure.savefig(path)
     plt.close(figure)

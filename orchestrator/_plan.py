@@ -11,18 +11,37 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 
 from clutterscope.detectors import SceneError, load_scene, prioritise
-from clutterscope.planners import CellModel, PushPlan, SafetyEnvelope, check_plan
+from clutterscope.planners import (
+    ArmKinematics,
+    CellModel,
+    PushPlan,
+    SafetyEnvelope,
+    Trajectory,
+    check_plan,
+)
 from clutterscope.plugins import PluginError, PluginRegistry
 
 from ._errors import UserError
 from ._offline import staged_output
 
-__all__ = ["PlanResult", "plan_scene", "simulated_cell_model"]
+if TYPE_CHECKING:
+    from clutterscope.drivers.mock import CellGeometry
+
+__all__ = [
+    "TRAJECTORIES_NAME",
+    "PlanResult",
+    "cell_model_for",
+    "load_trajectories",
+    "plan_detected",
+    "plan_scene",
+    "simulated_cell_model",
+]
 
 # The workspace box of the simulated cell, world frame, m: the table in front of the rail.
 _WORKSPACE_MIN = (-0.2, -0.8, 0.0)
@@ -180,4 +199,163 @@ def _plan_dict(plan: PushPlan, safe: bool, reasons: tuple[str, ...]) -> dict[str
         "rail_position_m": None if np.isnan(plan.rail_position) else round(plan.rail_position, 4),
         "duration_s": None if trajectory is None else round(trajectory.duration, 3),
         "segment_durations_s": segments,
+        # Every ray the planner weighed, for the report's figure; JSON has no inf, so a push
+        # that leaves the image has volume null.
+        "candidate_directions_deg": [
+            round(float(np.degrees(a)), 2) for a in np.asarray(plan.candidate_directions)
+        ],
+        "candidate_volumes_m3": [
+            float(v) if np.isfinite(v) else None for v in np.asarray(plan.candidate_volumes)
+        ],
     }
+
+
+# --- the cycle's planning (orchestrator/_stages.py) ---------------------------------------
+
+TRAJECTORIES_NAME = "trajectories.npz"
+"""File beside plans.json holding each planned push's sampled trajectory."""
+
+
+def cell_model_for(
+    geometry: CellGeometry,
+    *,
+    joints: npt.ArrayLike,
+    rail: float,
+    rail_limits: tuple[float, float],
+    kinematics: ArmKinematics | None = None,
+) -> CellModel:
+    """The planner's model of a cell with the arm and rail where they are now.
+
+    Like `simulated_cell_model`, from the cell's calibration (`CellGeometry`), but with the
+    current state: a plan starts from, and returns to, `joints` and `rail`.
+
+    Args:
+        geometry: The cell's transforms.
+        joints: The arm's joints now, (6,) rad.
+        rail: The rail position now, m.
+        rail_limits: The rail's soft limits (low, high), m (the rail driver's `limits`).
+        kinematics: The arm's kinematics; the UR3e's by default.
+    """
+    from clutterscope.drivers import Ur3eKinematics
+
+    q = np.asarray(joints, dtype=float)
+    if q.shape != (6,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"joints must be six finite angles, got {q.tolist()}")
+    return CellModel(
+        kinematics=kinematics if kinematics is not None else Ur3eKinematics(),
+        base_origin=(
+            geometry.base_x,
+            -geometry.rail_direction * geometry.rail_centre,
+            geometry.base_height,
+        ),
+        base_yaw=geometry.base_yaw,
+        rail_axis=(0.0, geometry.rail_direction, 0.0),
+        rail_limits=(float(rail_limits[0]), float(rail_limits[1])),
+        tip_offset=tuple(float(v) for v in geometry.tool_T_tip[:3, 3]),  # type: ignore[arg-type]
+        base_R_tool_down=geometry.tool_down,  # type: ignore[arg-type]
+        table_height=geometry.mat_top,
+        workspace_min=(_WORKSPACE_MIN[0], _WORKSPACE_MIN[1], geometry.mat_top),
+        workspace_max=_WORKSPACE_MAX,
+        current_joints=tuple(float(v) for v in q),  # type: ignore[arg-type]
+        current_rail=float(rail),
+    )
+
+
+def plan_detected(
+    registry: PluginRegistry,
+    detect_dir: Path,
+    *,
+    cell: CellModel,
+    planner: str = "radial-push",
+    params: dict[str, Any] | None = None,
+    targets: int = 3,
+    out_dir: Path | None = None,
+) -> PlanResult:
+    """`plan_scene` with planner parameters, for a cell in its current state.
+
+    Every plan is checked here with `check_plan` against `SafetyEnvelope(cell)`, whatever the
+    planner says. With `out_dir`, writes plans.json and plans.png as `plan_scene` does, and
+    `TRAJECTORIES_NAME` with the trajectory of every plan that has one (read it back with
+    `load_trajectories`).
+
+    Raises:
+        UserError: Unknown planner, parameters it rejects, or a detect folder or scene that
+            cannot be read or has no depth, intrinsics and pose.
+    """
+    try:
+        planner_class = registry.planner(planner)
+    except PluginError as exc:
+        raise UserError(str(exc)) from exc
+    try:
+        instance = planner_class(**dict(params or {}))
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"planner {planner!r} rejected its parameters: {exc}") from exc
+    try:
+        result = json.loads((detect_dir / "result.json").read_text())
+        scene_path = Path(result["scene"])
+        scores = np.load(detect_dir / "scores.npy")
+        labels = np.load(detect_dir / "superpixels.npy")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise UserError(
+            f"{detect_dir}: not a folder `clutterscope detect --out` wrote ({exc})"
+        ) from exc
+    try:
+        scene = load_scene(scene_path).scene
+    except SceneError as exc:
+        raise UserError(str(exc)) from exc
+    if scene.depth is None or scene.intrinsics is None or scene.pose is None:
+        raise UserError(
+            f"{scene_path}: planning needs depth, intrinsics and pose (a registered scene)"
+        )
+    if scores.shape != scene.shape[:2] or labels.shape != scene.shape[:2]:
+        raise UserError(f"{detect_dir}: scores {scores.shape} do not fit scene {scene.shape[:2]}")
+    chosen = prioritise(scores, labels.astype(np.int32), scene.valid, k=targets).targets
+    started = time.perf_counter()
+    plans = list(instance.plan(scene, scores, chosen, cell))
+    seconds = time.perf_counter() - started
+    envelope = SafetyEnvelope(cell)
+    verdicts: list[tuple[bool, tuple[str, ...]]] = []
+    for plan in plans:
+        if not plan.ok:
+            verdicts.append((False, tuple(plan.reasons)))
+            continue
+        verdict = check_plan(plan, envelope)
+        verdicts.append((verdict.ok, tuple(verdict.reasons)))
+    outcome = PlanResult(planner, scene_path, plans, verdicts, seconds, out_dir)
+    if out_dir is not None:
+        from ._figures import save_plans
+
+        with staged_output(out_dir) as stage:
+            (stage / "plans.json").write_text(json.dumps(outcome.to_dict(), indent=2) + "\n")
+            rgb = scene.rgb if scene.rgb is not None else np.zeros((*scene.shape[:2], 3), np.uint8)
+            save_plans(plans, rgb, stage / "plans.png")
+            arrays: dict[str, npt.NDArray[Any]] = {}
+            for index, plan in enumerate(plans):
+                if plan.trajectory is not None:
+                    arrays[f"plan_{index}_times"] = plan.trajectory.times
+                    arrays[f"plan_{index}_joints"] = plan.trajectory.joints
+                    arrays[f"plan_{index}_segments"] = np.asarray(plan.trajectory.segments)
+            np.savez(stage / TRAJECTORIES_NAME, **arrays)  # type: ignore[arg-type]
+    return outcome
+
+
+def load_trajectories(plan_dir: Path) -> dict[int, Trajectory]:
+    """The trajectories `plan_detected` wrote, by plan index (plans without one are absent).
+
+    Raises:
+        UserError: If the file is missing or malformed.
+    """
+    path = plan_dir / TRAJECTORIES_NAME
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            indices = sorted(int(key.split("_")[1]) for key in data.files if key.endswith("_times"))
+            return {
+                index: Trajectory(
+                    times=np.asarray(data[f"plan_{index}_times"], dtype=np.float64),
+                    joints=np.asarray(data[f"plan_{index}_joints"], dtype=np.float64),
+                    segments=tuple(str(s) for s in data[f"plan_{index}_segments"]),
+                )
+                for index in indices
+            }
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"{path}: no readable push trajectories ({exc})") from exc
