@@ -1,12 +1,71 @@
 """Errors of the orchestrator layer.
 
-UserError            bad input the user can fix: the CLI prints one line, exits 2
+```
+Exception
+├── UserError              bad input the user can fix: the CLI prints one line, exits 2
+├── BusError               a request over Zenoh did not get a good answer
+│   ├── NoResponder        nobody answered: not running, or not permitted (ACL)
+│   ├── RequestTimeout     a responder exists but did not answer in time (also TimeoutError)
+│   └── RemoteError        the responder answered with an error reply (`code`, `message`)
+└── TransitionError        an illegal state-machine transition (a bug or a stale command)
+```
 """
 
 from __future__ import annotations
 
-__all__ = ["UserError"]
+__all__ = [
+    "BusError",
+    "NoResponder",
+    "RemoteError",
+    "RequestTimeout",
+    "TransitionError",
+    "UserError",
+]
 
 
 class UserError(Exception):
     """Bad input (a path, a name, a parameter): reported as one line, exit status 2."""
+
+
+class BusError(Exception):
+    """A request over the bus did not get a good answer.
+
+    Attributes:
+        key: The key expression the request went to.
+    """
+
+    def __init__(self, message: str, *, key: str) -> None:
+        super().__init__(message)
+        self.key = key
+
+
+class NoResponder(BusError):  # noqa: N818 -- it names the situation, as Zenoh does
+    """No queryable answered: the component is not running, or the ACL refused the request.
+
+    Zenoh gives zero replies in both cases (ZENOH.md), so the message says both.
+    """
+
+
+class RequestTimeout(BusError, TimeoutError):  # noqa: N818 -- a TimeoutError
+    """A responder exists but its reply did not arrive within the deadline."""
+
+
+class RemoteError(BusError):
+    """The responder replied with an error.
+
+    Attributes:
+        code: Its machine-readable reason (`bad_request`, `unknown_verb`, `busy`, ...).
+        detail: Extra JSON fields of the reply (e.g. the driver's device name).
+    """
+
+    def __init__(self, message: str, *, key: str, code: str, detail: dict[str, object]) -> None:
+        super().__init__(message, key=key)
+        self.code = code
+        self.detail = detail
+
+    def __str__(self) -> str:
+        return f"{super().__str__()} [{self.code}]"
+
+
+class TransitionError(Exception):
+    """A state-machine transition the table does not allow."""

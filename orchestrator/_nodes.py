@@ -1,0 +1,436 @@
+"""Driver nodes: one device served on the bus, in the daemon's process or in its own.
+
+A node enters its device, declares the liveliness token
+``clutterscope/<cell>/<name>/alive/<kind>/<version>``, publishes the device's state on
+``<name>/state`` (and answers it as a retained value), and serves its commands on
+``<name>/rpc/<verb>``. Quick commands (`stop`) answer when done; commands that move or
+acquire answer at once with a job id and report on ``<name>/events`` as
+``<kind>.<operation>.started|completed|failed``; ``rpc/job`` answers a job's status by id.
+Acquired data goes out on ``<name>/data/lines`` (pushbroom) and ``<name>/data/frames`` (ToF)
+as `clutterscope.orchestrator._wire` frames, reliably.
+
+Every request is validated (a pydantic model per verb, unknown fields refused) before it
+reaches the device, so a malformed or hostile request gets an error reply and changes nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import logging
+import time
+from collections import OrderedDict
+from collections.abc import Awaitable, Callable
+from contextlib import AsyncExitStack
+from types import TracebackType
+from typing import Any, Self
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from clutterscope.drivers import (
+    Arm,
+    DriverError,
+    Lamp,
+    Lifecycle,
+    Pushbroom,
+    PushbroomLine,
+    Rail,
+    Stoppable,
+    Tof,
+)
+
+from ._bus import Bus, Request, RpcError, RpcHandler, dumps
+from ._wire import encode_frame, encode_line
+
+__all__ = ["PROTOCOL_VERSION", "DriverNode", "Params", "describe_error", "parse_params"]
+
+logger = logging.getLogger(__name__)
+
+PROTOCOL_VERSION = "1"
+"""Version of the node's verbs and payloads, carried in the liveliness token."""
+
+_STATE_PERIOD = 0.02
+"""Seconds between state publications while the state changes (a moving rail)."""
+_HEARTBEAT = 1.0
+"""Seconds between state publications when nothing changes."""
+_JOBS_KEPT = 256
+"""Finished jobs whose status `rpc/job` still answers."""
+_MAX_TIMEOUT = 86_400.0
+
+
+class Params(BaseModel):
+    """Base of every request model: unknown fields are refused, values frozen."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class _Timeout(Params):
+    timeout: float = Field(60.0, gt=0, le=_MAX_TIMEOUT)
+
+
+class _Stop(Params):
+    success: bool = True
+
+
+class _MoveTo(_Timeout):
+    position: float = Field(allow_inf_nan=False)
+    speed: float = Field(gt=0, allow_inf_nan=False)
+
+
+class _MoveJoints(_Timeout):
+    q: tuple[float, float, float, float, float, float]
+    speed: float = Field(gt=0, allow_inf_nan=False)
+
+
+class _MoveLine(_Timeout):
+    base_T_tool: tuple[  # noqa: N815 -- frames naming
+        tuple[float, float, float, float],
+        tuple[float, float, float, float],
+        tuple[float, float, float, float],
+        tuple[float, float, float, float],
+    ]
+    speed: float = Field(gt=0, allow_inf_nan=False)
+
+
+class _Dark(_Timeout):
+    n_lines: int = Field(100, ge=1, le=10_000)
+
+
+class _Job(Params):
+    job: int = Field(ge=0)
+
+
+def describe_error(exc: BaseException) -> dict[str, Any]:
+    """The JSON fields of a failure: code, message and, for a driver error, the device."""
+    if isinstance(exc, DriverError):
+        return {
+            "code": exc.code,
+            "message": str(exc.args[0]) if exc.args else exc.code,
+            "device": exc.device,
+            "error": type(exc).__name__,
+        }
+    if isinstance(exc, TimeoutError):
+        return {"code": "timeout", "message": str(exc) or "timed out", "error": "TimeoutError"}
+    return {"code": "internal", "message": f"{type(exc).__name__}: {exc}", "error": "internal"}
+
+
+def parse_params(model: type[Params], request: Request) -> Any:
+    """Validate a request against `model`; a failure is a `bad_request` error reply."""
+    try:
+        return model.model_validate(request.params)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or '(request)'}: {e['msg']}" for e in exc.errors()
+        )
+        raise RpcError("bad_request", f"{request.verb}: {problems}") from None
+
+
+class DriverNode:
+    """One device on the bus.
+
+    Args:
+        bus: The open bus.
+        name: The component name (the key chunk after the cell), e.g. "rail".
+        device: The driver, not yet entered: the node enters and leaves it.
+        backend: The backend's name ("mock", ...), reported in `describe`.
+        enter: Whether the node enters (connects) and leaves the device; False serves a device
+            whose lifetime something else owns (the simulated cell enters its five mocks).
+
+    `async with DriverNode(...)`: connects the device, then declares the token, the queryables
+    and the state publisher; leaving cancels running jobs, stops and disconnects the device,
+    and withdraws the token.
+    """
+
+    def __init__(
+        self, bus: Bus, name: str, device: Lifecycle, *, backend: str, enter: bool = True
+    ) -> None:
+        self.bus = bus
+        self._enter_device = enter
+        self.name = name
+        self.device = device
+        self.kind = device.kind
+        self.backend = backend
+        self._jobs: OrderedDict[int, dict[str, Any]] = OrderedDict()
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._ids = itertools.count(1)
+        self._stack = AsyncExitStack()
+        self._events = bus.publisher(bus.key(name, "events"), reliable=True)
+        self._state_pub = bus.publisher(bus.key(name, "state"))
+        self._snapshot: dict[str, Any] = {}
+        self._started = time.time()
+        self._log = logging.LoggerAdapter(logger, {"node": name})
+
+    def __repr__(self) -> str:
+        return f"DriverNode({self.name!r}, {self.kind}, backend={self.backend!r})"
+
+    async def __aenter__(self) -> Self:
+        """Connect the device and start serving."""
+        if self._enter_device:
+            await self._stack.enter_async_context(self.device)
+        try:
+            handlers = {**self._verbs(), "job": self._job_status, "describe": self._describe}
+            self.bus.serve(self.name, handlers)
+            self._snapshot = self._state()
+            self.bus.serve_value(self.bus.key(self.name, "state"), lambda: self._snapshot)
+            publisher = asyncio.create_task(self._publish_state(), name=f"{self.name}-state")
+            self._stack.push_async_callback(self._cancel, publisher)
+            self.bus.declare_token(self.bus.key(self.name, "alive", self.kind, PROTOCOL_VERSION))
+        except BaseException:
+            await self._stack.aclose()
+            raise
+        self._log.info("%s node serving %s (%s)", self.name, self.kind, self.backend)
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Cancel jobs, then stop and disconnect the device."""
+        for task in list(self._tasks):
+            task.cancel()
+        if self._tasks:
+            await asyncio.wait(self._tasks, timeout=2.0)
+        await self._stack.__aexit__(exc_type, exc, tb)
+
+    @staticmethod
+    async def _cancel(task: asyncio.Task[None]) -> None:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+    # -- state ---------------------------------------------------------------------------
+
+    def _state(self) -> dict[str, Any]:
+        dev: Any = self.device
+        state: dict[str, Any] = {"kind": self.kind, "time": time.time()}
+        if isinstance(dev, Lamp):
+            s = dev.state
+            state |= {"on": s.on, "warm_fraction": s.warm_fraction, "warm": s.warm}
+        elif isinstance(dev, Rail):
+            state |= {
+                "position": dev.position,
+                "moving": dev.moving,
+                "homed": dev.homed,
+                "limits": list(dev.limits),
+                "max_speed": dev.max_speed,
+            }
+        elif isinstance(dev, Arm):
+            state |= {
+                "joints": np.asarray(dev.joints).tolist(),
+                "base_T_tool": np.asarray(dev.base_T_tool).tolist(),
+                "protective_stop": dev.protective_stop,
+                "moving": dev.moving,
+            }
+        running = [job["operation"] for job in self._jobs.values() if job["status"] == "running"]
+        state["busy"] = running
+        return state
+
+    async def _publish_state(self) -> None:
+        last_sent = 0.0
+        previous: dict[str, Any] = {}
+        while True:
+            await asyncio.sleep(_STATE_PERIOD)
+            snapshot = self._state()
+            changed = {k: v for k, v in snapshot.items() if k != "time"} != previous
+            now = time.monotonic()
+            if changed or now - last_sent >= _HEARTBEAT:
+                self._snapshot = snapshot
+                previous = {k: v for k, v in snapshot.items() if k != "time"}
+                self._state_pub.put(dumps(snapshot))
+                last_sent = now
+
+    # -- jobs ----------------------------------------------------------------------------
+
+    def _event(self, operation: str, phase: str, **fields: Any) -> None:
+        self._events.put(
+            dumps({"event": f"{self.kind}.{operation}.{phase}", "time": time.time(), **fields})
+        )
+
+    def _start_job(
+        self, operation: str, work: Callable[[int], Awaitable[dict[str, Any] | None]]
+    ) -> dict[str, Any]:
+        job = next(self._ids)
+        record: dict[str, Any] = {"job": job, "operation": operation, "status": "running"}
+        self._jobs[job] = record
+        while len(self._jobs) > _JOBS_KEPT:
+            self._jobs.popitem(last=False)
+
+        async def run() -> None:
+            self._event(operation, "started", job=job)
+            try:
+                result = await work(job)
+            except asyncio.CancelledError:
+                record.update(status="failed", code="cancelled", message="node stopping")
+                self._event(operation, "failed", job=job, code="cancelled", message="cancelled")
+                raise
+            except Exception as exc:  # reported as the job's failure; the node keeps serving
+                error = describe_error(exc)
+                record.update(status="failed", **error)
+                self._log.warning("%s %s job %d failed: %s", self.name, operation, job, exc)
+                self._snapshot = self._state()
+                self._event(operation, "failed", job=job, state=self._snapshot, **error)
+            else:
+                record.update(status="completed", result=result or {})
+                self._snapshot = self._state()
+                self._event(
+                    operation, "completed", job=job, result=result or {}, state=self._snapshot
+                )
+
+        task = asyncio.create_task(run(), name=f"{self.name}-{operation}-{job}")
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return {"job": job, "accepted": operation}
+
+    async def _job_status(self, request: Request) -> dict[str, Any]:
+        job = parse_params(_Job, request).job
+        if job not in self._jobs:
+            raise RpcError("unknown_job", f"no job {job} on {self.name} (or it is too old)")
+        return dict(self._jobs[job])
+
+    async def _describe(self, request: Request) -> dict[str, Any]:
+        parse_params(Params, request)
+        info: dict[str, Any] = {
+            "name": self.name,
+            "kind": self.kind,
+            "backend": self.backend,
+            "device": getattr(self.device, "device", self.name),
+            "protocol": PROTOCOL_VERSION,
+            "started": self._started,
+        }
+        if isinstance(self.device, Pushbroom):
+            info["wavelengths"] = self.device.wavelengths.tolist()
+        return info
+
+    async def _stop(self, request: Request) -> dict[str, Any]:
+        params = parse_params(_Stop, request)
+        assert isinstance(self.device, Stoppable)
+        try:
+            await self.device.stop(success=params.success)
+        except DriverError as exc:
+            raise RpcError(**describe_error(exc)) from exc
+        return {"stopped": True}
+
+    # -- verbs per kind ------------------------------------------------------------------
+
+    def _verbs(self) -> dict[str, RpcHandler]:
+        dev: Any = self.device
+        verbs: dict[str, RpcHandler] = {}
+        if isinstance(dev, Stoppable):
+            verbs["stop"] = self._stop
+        if isinstance(dev, Lamp):
+            verbs |= self._lamp_verbs(dev)
+        elif isinstance(dev, Rail):
+            verbs |= self._rail_verbs(dev)
+        elif isinstance(dev, Pushbroom):
+            verbs |= self._pushbroom_verbs(dev)
+        elif isinstance(dev, Tof):
+            verbs |= self._tof_verbs(dev)
+        elif isinstance(dev, Arm):
+            verbs |= self._arm_verbs(dev)
+        else:
+            raise TypeError(f"{dev!r} satisfies none of the driver interfaces")
+        return verbs
+
+    def _job_verb(
+        self, model: type[Params], action: Callable[[Any], Awaitable[dict[str, Any] | None]]
+    ) -> RpcHandler:
+        async def handler(request: Request) -> dict[str, Any]:
+            params = parse_params(model, request)
+            return self._start_job(request.verb, lambda _job: action(params))
+
+        return handler
+
+    def _lamp_verbs(self, lamp: Lamp) -> dict[str, RpcHandler]:
+        async def ensure_on(p: _Timeout) -> None:
+            await lamp.ensure_on(timeout=p.timeout)
+
+        async def ensure_off(p: _Timeout) -> None:
+            await lamp.ensure_off(timeout=p.timeout)
+
+        async def wait_for_warm(p: _Timeout) -> None:
+            await lamp.wait_for_warm(timeout=p.timeout)
+
+        return {
+            "ensure_on": self._job_verb(_Timeout, ensure_on),
+            "ensure_off": self._job_verb(_Timeout, ensure_off),
+            "wait_for_warm": self._job_verb(_Timeout, wait_for_warm),
+        }
+
+    def _rail_verbs(self, rail: Rail) -> dict[str, RpcHandler]:
+        async def home(p: _Timeout) -> dict[str, Any]:
+            await rail.home(timeout=p.timeout)
+            return {"position": rail.position}
+
+        async def move_to(p: _MoveTo) -> dict[str, Any]:
+            await rail.move_to(p.position, p.speed, timeout=p.timeout)
+            return {"position": rail.position}
+
+        async def wait_for_idle(p: _Timeout) -> dict[str, Any]:
+            await rail.wait_for_idle(timeout=p.timeout)
+            return {"position": rail.position}
+
+        return {
+            "home": self._job_verb(_Timeout, home),
+            "move_to": self._job_verb(_MoveTo, move_to),
+            "wait_for_idle": self._job_verb(_Timeout, wait_for_idle),
+        }
+
+    def _pushbroom_verbs(self, camera: Pushbroom) -> dict[str, RpcHandler]:
+        lines_out = self.bus.publisher(self.bus.key(self.name, "data", "lines"), reliable=True)
+
+        async def stream(job: int, p: _Timeout) -> dict[str, Any]:
+            index = 0
+            async for line in camera.lines(timeout=p.timeout):
+                lines_out.put(encode_line(job, index, line))
+                index += 1
+            return {"lines": index}
+
+        async def dark(job: int, p: _Dark) -> dict[str, Any]:
+            counts = await camera.dark_reference(p.n_lines, timeout=p.timeout)
+            for index, frame in enumerate(counts):
+                line = PushbroomLine(seq=index, timestamp=0.0, rail_position=0.0, counts=frame)
+                lines_out.put(encode_line(job, index, line))
+            return {"lines": len(counts)}
+
+        async def start_stream(request: Request) -> dict[str, Any]:
+            params = parse_params(_Timeout, request)
+            return self._start_job("lines", lambda job: stream(job, params))
+
+        async def dark_reference(request: Request) -> dict[str, Any]:
+            params = parse_params(_Dark, request)
+            return self._start_job("dark_reference", lambda job: dark(job, params))
+
+        return {"start_stream": start_stream, "dark_reference": dark_reference}
+
+    def _tof_verbs(self, tof: Tof) -> dict[str, RpcHandler]:
+        frames_out = self.bus.publisher(self.bus.key(self.name, "data", "frames"), reliable=True)
+
+        async def capture(job: int, p: _Timeout) -> dict[str, Any]:
+            frame = await tof.capture(timeout=p.timeout)
+            frame.validate()
+            frames_out.put(encode_frame(job, frame))
+            return {"width": frame.intrinsics.width, "height": frame.intrinsics.height}
+
+        async def start_capture(request: Request) -> dict[str, Any]:
+            params = parse_params(_Timeout, request)
+            return self._start_job("capture", lambda job: capture(job, params))
+
+        return {"capture": start_capture}
+
+    def _arm_verbs(self, arm: Arm) -> dict[str, RpcHandler]:
+        async def move_joints(p: _MoveJoints) -> None:
+            await arm.move_joints(np.asarray(p.q), p.speed, timeout=p.timeout)
+
+        async def move_line(p: _MoveLine) -> None:
+            await arm.move_line(np.asarray(p.base_T_tool), p.speed, timeout=p.timeout)
+
+        async def clear(p: _Timeout) -> None:
+            await arm.clear_protective_stop(timeout=p.timeout)
+
+        return {
+            "move_joints": self._job_verb(_MoveJoints, move_joints),
+            "move_line": self._job_verb(_MoveLine, move_line),
+            "clear_protective_stop": self._job_verb(_Timeout, clear),
+        }

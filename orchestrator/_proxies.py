@@ -1,0 +1,618 @@
+"""Driver proxies: the driver Protocols, implemented over the bus.
+
+The orchestrator talks to every device through one of these, whether its node runs in the
+daemon's process or on another host; each satisfies its kind's Protocol from
+`clutterscope.drivers`, so the cycle's stages cannot tell a proxy from a local driver.
+
+A proxy keeps three subscriptions for its node: the state (readbacks show the last published
+state, never raise), the events (job results, routed to the waiting command by job id) and
+the node's liveliness token. Losing the token fails every wait in progress at once with
+`DriverConnectError` ("connection_lost"), which is how a killed driver process faults a
+cycle within the bus's link-loss detection time rather than at the end of a timeout.
+
+Bus failures map onto the driver errors: no responder -> `DriverConnectError`, a request
+that timed out -> `DriverTimeoutError`, an error reply -> the error class the node named.
+"""
+
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+from collections import defaultdict, deque
+from collections.abc import AsyncGenerator
+from types import TracebackType
+from typing import Any, Self
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from clutterscope.drivers import (
+    DEFAULT_TIMEOUT,
+    DeviceKind,
+    DriverCommandError,
+    DriverConnectError,
+    DriverError,
+    DriverTimeoutError,
+    InterlockTripped,
+    LampState,
+    PushbroomLine,
+    TofFrame,
+)
+
+from ._bus import Bus, Subscription
+from ._errors import BusError, NoResponder, RemoteError, RequestTimeout
+from ._wire import LineFrame, decode_frame, decode_line
+
+__all__ = [
+    "PROXIES",
+    "ArmProxy",
+    "DriverProxy",
+    "LampProxy",
+    "PushbroomProxy",
+    "RailProxy",
+    "TofProxy",
+]
+
+logger = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+_ERRORS: dict[str, type[DriverError]] = {
+    "DriverCommandError": DriverCommandError,
+    "DriverConnectError": DriverConnectError,
+    "DriverTimeoutError": DriverTimeoutError,
+    "InterlockTripped": InterlockTripped,
+    "TimeoutError": DriverTimeoutError,
+}
+
+_JOB_GRACE = 10.0
+"""Wall seconds a proxy waits beyond a command's device-clock timeout (the node enforces the
+timeout itself and reports its failure; the grace covers transport and rendering time)."""
+_TAIL_GRACE = 1.0
+"""Wall seconds to wait for data frames still in flight after their job's completion event."""
+
+
+def _error_from(fields: dict[str, Any], device: str) -> DriverError:
+    cls = _ERRORS.get(str(fields.get("error")), DriverCommandError)
+    message = str(fields.get("message", "failed"))
+    return cls(message, device=str(fields.get("device", device)), code=str(fields.get("code")))
+
+
+class DriverProxy:
+    """Base of the proxies: lifecycle, state, job events and liveliness of one node.
+
+    Args:
+        bus: The open bus.
+        name: The node's component name (its key chunk), e.g. "rail".
+        request_timeout: Wall seconds an RPC may take to be answered.
+        connect_timeout: Wall seconds to wait for the node's liveliness token on enter.
+    """
+
+    kind: DeviceKind
+
+    def __init__(
+        self,
+        bus: Bus,
+        name: str | None = None,
+        *,
+        request_timeout: float = 2.0,
+        connect_timeout: float = 5.0,
+    ) -> None:
+        self.bus = bus
+        self.name = name if name is not None else self.kind
+        self.device = f"bus:{self.name}"
+        self.request_timeout = request_timeout
+        self.connect_timeout = connect_timeout
+        self._state: dict[str, Any] = {}
+        self._events: dict[int, dict[str, Any]] = {}
+        self._waiters: dict[int, asyncio.Future[dict[str, Any]]] = {}
+        self._alive = asyncio.Event()
+        self._lost = asyncio.Event()
+        self._subs: list[Subscription[Any]] = []
+        self._tasks: list[asyncio.Task[None]] = []
+        self._entered = False
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, alive={self.alive})"
+
+    @property
+    def alive(self) -> bool:
+        """Whether the node's liveliness token is present."""
+        return self._alive.is_set() and not self._lost.is_set()
+
+    @property
+    def state(self) -> Any:
+        """The node's last published state (a dict; subclasses give typed readbacks)."""
+        return dict(self._state)
+
+    async def __aenter__(self) -> Self:
+        """Subscribe, wait for the node to be alive and read its state."""
+        if self._entered:
+            raise RuntimeError(f"{self!r} was already entered; make a new proxy")
+        self._entered = True
+        bus = self.bus
+        self._subs.append(bus.subscribe(bus.key(self.name, "state"), _json_sample, maxsize=4))
+        self._subs.append(bus.subscribe(bus.key(self.name, "events"), _json_sample, reliable=True))
+        self._subs.append(bus.watch_liveliness(bus.key(self.name, "alive", "**")))
+        self._on_enter()
+        state, events, liveliness = self._subs[:3]
+        self._tasks += [
+            asyncio.create_task(self._follow_state(state)),
+            asyncio.create_task(self._follow_events(events)),
+            asyncio.create_task(self._follow_liveliness(liveliness)),
+        ]
+        try:
+            async with asyncio.timeout(self.connect_timeout):
+                await self._alive.wait()
+            self._state = await bus.get_value(
+                bus.key(self.name, "state"), timeout=self.request_timeout
+            )
+        except (TimeoutError, BusError) as exc:
+            await self._close()
+            raise DriverConnectError(
+                f"no live {self.kind} node {self.name!r} on the bus ({exc or 'timed out'})",
+                device=self.device,
+                code="no_node",
+            ) from exc
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Drop the subscriptions; the node and its device keep running (they are not ours)."""
+        await self._close()
+
+    async def _close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        for sub in self._subs:
+            sub.close()
+        for waiter in self._waiters.values():
+            waiter.cancel()
+
+    def _on_enter(self) -> None:
+        """Subclass hook: declare data subscriptions before the node is awaited."""
+
+    async def _follow_state(self, sub: Subscription[Any]) -> None:
+        async for state in sub:
+            if isinstance(state, dict):
+                self._state = state
+
+    async def _follow_events(self, sub: Subscription[Any]) -> None:
+        async for event in sub:
+            if not isinstance(event, dict) or not isinstance(event.get("job"), int):
+                continue
+            if str(event.get("event", "")).endswith(".started"):
+                continue
+            if isinstance(event.get("state"), dict):
+                self._state = event["state"]
+            job = event["job"]
+            waiter = self._waiters.pop(job, None)
+            if waiter is not None and not waiter.done():
+                waiter.set_result(event)
+            else:
+                self._events[job] = event  # the reply with its id has not arrived yet
+                while len(self._events) > 256:
+                    self._events.pop(next(iter(self._events)))
+
+    async def _follow_liveliness(self, sub: Subscription[tuple[str, bool]]) -> None:
+        async for _key, alive in sub:
+            if alive:
+                self._lost.clear()
+                self._alive.set()
+            elif self._alive.is_set():
+                logger.warning("%s: the node's liveliness token is gone", self.name)
+                self._lost.set()
+                for waiter in self._waiters.values():
+                    if not waiter.done():
+                        waiter.set_exception(self._lost_error())
+
+    def _lost_error(self) -> DriverConnectError:
+        return DriverConnectError(
+            f"the {self.kind} node {self.name!r} left the bus",
+            device=self.device,
+            code="connection_lost",
+        )
+
+    def _require(self, what: str) -> None:
+        if not self._entered:
+            raise RuntimeError(f"{self.device}.{what}: use the proxy inside `async with`")
+        if self._lost.is_set():
+            raise self._lost_error()
+
+    async def _call(self, verb: str, params: dict[str, Any] | None = None) -> Any:
+        """One RPC, bus errors mapped onto driver errors."""
+        self._require(verb)
+        try:
+            return await self.bus.request(
+                self.name, verb, params or {}, timeout=self.request_timeout
+            )
+        except RemoteError as exc:
+            fields = {"message": exc.args[0] if exc.args else "", **exc.detail, "code": exc.code}
+            raise _error_from(fields, self.device) from exc
+        except RequestTimeout as exc:
+            raise DriverTimeoutError(str(exc), device=self.device, code="request_timeout") from exc
+        except NoResponder as exc:
+            raise DriverConnectError(str(exc), device=self.device, code="no_responder") from exc
+
+    async def _job(self, verb: str, params: dict[str, Any], timeout: float) -> dict[str, Any]:
+        """Start a job and wait for its result (raising its failure as a driver error)."""
+        accepted = await self._call(verb, {**params, "timeout": timeout})
+        job = int(accepted["job"])
+        event = self._events.pop(job, None)
+        if event is None:
+            waiter: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+            self._waiters[job] = waiter
+            try:
+                async with asyncio.timeout(timeout + _JOB_GRACE):
+                    event = await waiter
+            except TimeoutError:
+                raise DriverTimeoutError(
+                    f"{verb} job {job}: no result within {timeout + _JOB_GRACE:.1f} s",
+                    device=self.device,
+                    code="timeout",
+                ) from None
+            finally:
+                self._waiters.pop(job, None)
+        if str(event.get("event", "")).endswith(".failed"):
+            raise _error_from(event, self.device)
+        result = event.get("result", {})
+        return result if isinstance(result, dict) else {}
+
+
+class _StoppableProxy(DriverProxy):
+    async def stop(self, *, success: bool = True) -> None:
+        """Stop the device now."""
+        await self._call("stop", {"success": success})
+
+
+def _json_sample(sample: zenoh.Sample) -> Any:
+    return json.loads(sample.payload.to_bytes())
+
+
+class LampProxy(DriverProxy):
+    """A `Lamp` over the bus."""
+
+    kind: DeviceKind = "lamp"
+
+    @property
+    def state(self) -> LampState:
+        """The lamp's last published on/off and warm-up state."""
+        s = self._state
+        return LampState(
+            on=bool(s.get("on", False)),
+            warm_fraction=float(s.get("warm_fraction", 0.0)),
+            warm=bool(s.get("warm", False)),
+        )
+
+    async def ensure_on(self, *, timeout: float = DEFAULT_TIMEOUT) -> None:
+        """Switch on if off."""
+        await self._job("ensure_on", {}, timeout)
+
+    async def ensure_off(self, *, timeout: float = DEFAULT_TIMEOUT) -> None:
+        """Switch off if on."""
+        await self._job("ensure_off", {}, timeout)
+
+    async def wait_for_warm(self, *, timeout: float = DEFAULT_TIMEOUT) -> None:
+        """Return once warm."""
+        await self._job("wait_for_warm", {}, timeout)
+
+
+class RailProxy(_StoppableProxy):
+    """A `Rail` over the bus."""
+
+    kind: DeviceKind = "rail"
+
+    @property
+    def position(self) -> float:
+        """Last published carriage position, m."""
+        return float(self._state.get("position", float("nan")))
+
+    @property
+    def moving(self) -> bool:
+        """Whether the carriage was moving at the last publication."""
+        return bool(self._state.get("moving", False))
+
+    @property
+    def limits(self) -> tuple[float, float]:
+        """Soft limits, m."""
+        lo, hi = self._state.get("limits", (float("nan"), float("nan")))
+        return float(lo), float(hi)
+
+    @property
+    def homed(self) -> bool:
+        """Whether the position is referenced."""
+        return bool(self._state.get("homed", False))
+
+    @property
+    def max_speed(self) -> float:
+        """Fastest allowed speed, m/s."""
+        return float(self._state.get("max_speed", 0.0))
+
+    async def home(self, *, timeout: float = DEFAULT_TIMEOUT) -> None:
+        """Reference the position."""
+        await self._job("home", {}, timeout)
+
+    async def move_to(
+        self, position: float, speed: float, *, timeout: float = DEFAULT_TIMEOUT
+    ) -> None:
+        """Move to `position` (m) at `speed` (m/s); stops the rail if cancelled."""
+        try:
+            await self._job("move_to", {"position": position, "speed": speed}, timeout)
+        except asyncio.CancelledError:
+            with contextlib.suppress(DriverError):
+                await asyncio.shield(self.stop(success=False))
+            raise
+
+    async def wait_for_idle(self, *, timeout: float = DEFAULT_TIMEOUT) -> None:
+        """Return once not moving."""
+        await self._job("wait_for_idle", {}, timeout)
+
+
+class TofProxy(DriverProxy):
+    """A `Tof` over the bus; frames arrive on ``data/frames``."""
+
+    kind: DeviceKind = "tof"
+
+    def _on_enter(self) -> None:
+        self._frames: dict[int, TofFrame] = {}
+        self._frame_sub = self.bus.subscribe(
+            self.bus.key(self.name, "data", "frames"),
+            lambda s: decode_frame(s.payload.to_bytes()),
+            reliable=True,
+        )
+        self._subs.append(self._frame_sub)
+        self._tasks.append(asyncio.create_task(self._collect()))
+        self._frame_arrived = asyncio.Event()
+
+    async def _collect(self) -> None:
+        async for job, frame in self._frame_sub:
+            self._frames[job] = frame
+            while len(self._frames) > 4:
+                self._frames.pop(next(iter(self._frames)))
+            self._frame_arrived.set()
+
+    async def capture(self, *, timeout: float = DEFAULT_TIMEOUT) -> TofFrame:
+        """Capture one frame."""
+        accepted = await self._call("capture", {"timeout": timeout})
+        job = int(accepted["job"])
+        # Wait for the completion, then for the frame (published just before it).
+        event = self._events.pop(job, None)
+        if event is None:
+            waiter: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+            self._waiters[job] = waiter
+            try:
+                async with asyncio.timeout(timeout + _JOB_GRACE):
+                    event = await waiter
+            finally:
+                self._waiters.pop(job, None)
+        if str(event.get("event", "")).endswith(".failed"):
+            raise _error_from(event, self.device)
+        try:
+            async with asyncio.timeout(_TAIL_GRACE):
+                while job not in self._frames:
+                    self._frame_arrived.clear()
+                    await self._frame_arrived.wait()
+        except TimeoutError:
+            raise DriverCommandError(
+                f"capture job {job} completed but its frame never arrived",
+                device=self.device,
+                code="frame_lost",
+            ) from None
+        return self._frames.pop(job)
+
+
+class PushbroomProxy(_StoppableProxy):
+    """A `Pushbroom` over the bus; lines arrive reliably on ``data/lines``.
+
+    Each line of a stream carries its index in the stream: a missing or repeated index is a
+    fault (`DriverCommandError` "line_gap"), never a silently shorter scan.
+    """
+
+    kind: DeviceKind = "pushbroom"
+
+    def _on_enter(self) -> None:
+        self._line_sub = self.bus.subscribe(
+            self.bus.key(self.name, "data", "lines"),
+            lambda s: decode_line(s.payload.to_bytes()),
+            reliable=True,
+        )
+        self._subs.append(self._line_sub)
+        self._queues: dict[int, asyncio.Queue[LineFrame]] = {}
+        self._early: defaultdict[int, deque[LineFrame]] = defaultdict(deque)
+        self._tasks.append(asyncio.create_task(self._route()))
+        self._wavelengths: FloatArray | None = None
+
+    async def __aenter__(self) -> Self:
+        """As `DriverProxy`, plus the camera's wavelengths."""
+        await super().__aenter__()
+        info = await self._call("describe")
+        self._wavelengths = np.asarray(info["wavelengths"], dtype=np.float64)
+        return self
+
+    async def _route(self) -> None:
+        async for frame in self._line_sub:
+            queue = self._queues.get(frame.job)
+            if queue is not None:
+                queue.put_nowait(frame)
+            else:
+                # Lines can overtake the reply that names their job; keep them until it lands,
+                # but only for a few recent jobs.
+                self._early[frame.job].append(frame)
+                while len(self._early) > 4:
+                    self._early.pop(next(iter(self._early)))
+
+    @property
+    def wavelengths(self) -> FloatArray:
+        """Band centres, nm."""
+        if self._wavelengths is None:
+            raise RuntimeError(f"{self.device}: enter the proxy first")
+        return self._wavelengths.copy()
+
+    def _open_queue(self, job: int) -> asyncio.Queue[LineFrame]:
+        queue: asyncio.Queue[LineFrame] = asyncio.Queue()
+        for frame in self._early.pop(job, ()):
+            queue.put_nowait(frame)
+        self._queues[job] = queue
+        return queue
+
+    async def _stream(
+        self, verb: str, params: dict[str, Any], timeout: float
+    ) -> AsyncGenerator[LineFrame, None]:
+        accepted = await self._call(verb, {**params, "timeout": timeout})
+        job = int(accepted["job"])
+        queue = self._open_queue(job)
+        waiter: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        early = self._events.pop(job, None)
+        if early is not None:
+            waiter.set_result(early)
+        else:
+            self._waiters[job] = waiter
+        expected = 0
+        finished = False
+        try:
+            while True:
+                if waiter.done():
+                    event = waiter.result()
+                    if str(event.get("event", "")).endswith(".failed"):
+                        raise _error_from(event, self.device)
+                    total = int(event.get("result", {}).get("lines", expected))
+                    while expected < total:
+                        try:
+                            async with asyncio.timeout(_TAIL_GRACE):
+                                frame = await queue.get()
+                        except TimeoutError:
+                            raise self._gap(job, expected, None) from None
+                        expected = self._check(job, frame, expected)
+                        yield frame
+                    finished = True
+                    return
+                get: asyncio.Future[Any] = asyncio.ensure_future(queue.get())
+                try:
+                    done, _ = await asyncio.wait(
+                        {get, waiter},
+                        timeout=timeout + _JOB_GRACE,
+                        return_when=asyncio.FIRST_COMPLETED,
+                    )
+                finally:
+                    if not get.done():
+                        get.cancel()
+                if get in done:
+                    frame = get.result()
+                    expected = self._check(job, frame, expected)
+                    yield frame
+                elif not done:
+                    raise DriverTimeoutError(
+                        f"no line for {timeout + _JOB_GRACE:.1f} s",
+                        device=self.device,
+                        code="timeout",
+                    )
+        finally:
+            self._queues.pop(job, None)
+            self._waiters.pop(job, None)
+            if not finished and not self._lost.is_set():
+                # The consumer left early or the stream failed: end the acquisition.
+                with contextlib.suppress(DriverError, BusError):
+                    await asyncio.shield(self.stop(success=False))
+
+    def _check(self, job: int, frame: LineFrame, expected: int) -> int:
+        if frame.index != expected:
+            raise self._gap(job, expected, frame.index)
+        return expected + 1
+
+    def _gap(self, job: int, expected: int, got: int | None) -> DriverCommandError:
+        seen = "nothing more arrived" if got is None else f"line {got} arrived"
+        return DriverCommandError(
+            f"stream {job}: line {expected} is missing ({seen})",
+            device=self.device,
+            code="line_gap",
+        )
+
+    async def lines(
+        self, *, timeout: float = DEFAULT_TIMEOUT
+    ) -> AsyncGenerator[PushbroomLine, None]:
+        """Stream lines while the rail moves (see `clutterscope.drivers.Pushbroom.lines`)."""
+        async for frame in self._stream("start_stream", {}, timeout):
+            yield frame.line
+
+    async def dark_reference(
+        self, n_lines: int = 100, *, timeout: float = DEFAULT_TIMEOUT
+    ) -> npt.NDArray[np.uint16]:
+        """Record `n_lines` dark lines: (n_lines, 640, 273) uint16."""
+        frames = [
+            f.line.counts
+            async for f in self._stream("dark_reference", {"n_lines": n_lines}, timeout)
+        ]
+        return np.stack(frames)
+
+
+class ArmProxy(_StoppableProxy):
+    """An `Arm` over the bus."""
+
+    kind: DeviceKind = "arm"
+
+    @property
+    def joints(self) -> FloatArray:
+        """Last published joints, rad."""
+        return np.asarray(self._state.get("joints", [np.nan] * 6), dtype=np.float64)
+
+    @property
+    def base_T_tool(self) -> FloatArray:  # noqa: N802 -- frames naming
+        """Last published flange pose in the base frame."""
+        pose = self._state.get("base_T_tool")
+        return np.asarray(pose if pose is not None else np.full((4, 4), np.nan), dtype=np.float64)
+
+    @property
+    def protective_stop(self) -> bool:
+        """Whether a protective stop was active at the last publication."""
+        return bool(self._state.get("protective_stop", False))
+
+    @property
+    def moving(self) -> bool:
+        """Whether the arm was moving at the last publication."""
+        return bool(self._state.get("moving", False))
+
+    async def move_joints(
+        self, q: npt.ArrayLike, speed: float, *, timeout: float = DEFAULT_TIMEOUT
+    ) -> None:
+        """Move to joint target `q` (rad); stops the arm if cancelled."""
+        params = {"q": np.asarray(q, dtype=float).tolist(), "speed": speed}
+        await self._moving("move_joints", params, timeout)
+
+    async def move_line(
+        self, base_T_tool: npt.ArrayLike, speed: float, *, timeout: float = DEFAULT_TIMEOUT
+    ) -> None:
+        """Move the tool along a line to `base_T_tool` at `speed` m/s; stops if cancelled."""
+        params = {"base_T_tool": np.asarray(base_T_tool, dtype=float).tolist(), "speed": speed}
+        await self._moving("move_line", params, timeout)
+
+    async def _moving(self, verb: str, params: dict[str, Any], timeout: float) -> None:
+        try:
+            await self._job(verb, params, timeout)
+        except asyncio.CancelledError:
+            with contextlib.suppress(DriverError):
+                await asyncio.shield(self.stop(success=False))
+            raise
+
+    async def clear_protective_stop(self, *, timeout: float = DEFAULT_TIMEOUT) -> None:
+        """Release a protective stop."""
+        await self._job("clear_protective_stop", {}, timeout)
+
+
+PROXIES: dict[DeviceKind, type[DriverProxy]] = {
+    "lamp": LampProxy,
+    "rail": RailProxy,
+    "pushbroom": PushbroomProxy,
+    "tof": TofProxy,
+    "arm": ArmProxy,
+}
+"""The proxy class of each device kind."""

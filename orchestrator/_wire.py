@@ -1,0 +1,130 @@
+"""Binary frames on ``data/<stream>``: pushbroom lines and ToF frames, with small headers.
+
+A line frame is a fixed little-endian header followed by the raw counts, so a 640 x 273
+uint16 line costs one copy on each side and no parsing of the bulk:
+
+```
+magic "CSL1" | job u64 | index u64 | seq u64 | timestamp f64 | rail_position f64
+             | pixels u16 | bands u16 | counts: pixels*bands uint16 little-endian
+```
+
+`job` names the acquisition the line belongs to (the node's job id), `index` counts the
+lines of that job from 0 so that the receiver sees a lost line as a gap, and `seq` is the
+camera's own sequence number. A ToF frame is "CSF1", the job id, then an ``.npz`` of the
+arrays and a JSON header (intrinsics, timestamp).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from clutterscope.detectors import CameraIntrinsics
+from clutterscope.drivers import PushbroomLine, TofFrame
+
+__all__ = ["LineFrame", "WireError", "decode_frame", "decode_line", "encode_frame", "encode_line"]
+
+_LINE = struct.Struct("<4sQQQddHH")
+_LINE_MAGIC = b"CSL1"
+_FRAME = struct.Struct("<4sQ")
+_FRAME_MAGIC = b"CSF1"
+_MAX_FRAME_BYTES = 64 << 20
+
+
+class WireError(ValueError):
+    """A data frame that does not decode: wrong magic, truncated, inconsistent."""
+
+
+@dataclass(frozen=True, eq=False)
+class LineFrame:
+    """A decoded line frame.
+
+    Attributes:
+        job: The acquisition job the line belongs to.
+        index: Its position in that job's stream, from 0.
+        line: The line itself.
+    """
+
+    job: int
+    index: int
+    line: PushbroomLine
+
+
+def encode_line(job: int, index: int, line: PushbroomLine) -> bytes:
+    """The frame of one line (counts must be (pixels, bands) uint16)."""
+    counts = np.ascontiguousarray(line.counts, dtype="<u2")
+    pixels, bands = counts.shape
+    header = _LINE.pack(
+        _LINE_MAGIC, job, index, line.seq, line.timestamp, line.rail_position, pixels, bands
+    )
+    return header + counts.tobytes()
+
+
+def decode_line(data: bytes) -> LineFrame:
+    """Decode a line frame.
+
+    Raises:
+        WireError: On a wrong magic or a length that does not match the header.
+    """
+    if len(data) < _LINE.size:
+        raise WireError(f"line frame of {len(data)} B is shorter than its header")
+    magic, job, index, seq, timestamp, position, pixels, bands = _LINE.unpack_from(data)
+    if magic != _LINE_MAGIC:
+        raise WireError(f"not a line frame (magic {magic!r})")
+    expected = _LINE.size + 2 * pixels * bands
+    if len(data) != expected:
+        raise WireError(f"line frame of {len(data)} B, its header says {expected}")
+    counts = np.frombuffer(data, dtype="<u2", offset=_LINE.size).reshape(pixels, bands)
+    line = PushbroomLine(
+        seq=seq, timestamp=timestamp, rail_position=position, counts=counts.astype(np.uint16)
+    )
+    return LineFrame(job=job, index=index, line=line)
+
+
+def encode_frame(job: int, frame: TofFrame) -> bytes:
+    """The frame of one ToF capture."""
+    meta = {"intrinsics": frame.intrinsics.to_dict(), "timestamp": frame.timestamp}
+    buffer = io.BytesIO()
+    np.savez(
+        buffer,
+        rgb=frame.rgb,
+        depth=frame.depth,
+        world_T_camera=np.asarray(frame.world_T_camera, dtype=np.float64),
+        meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+    )
+    return _FRAME.pack(_FRAME_MAGIC, job) + buffer.getvalue()
+
+
+def decode_frame(data: bytes) -> tuple[int, TofFrame]:
+    """Decode a ToF frame: (job, frame).
+
+    Raises:
+        WireError: On a wrong magic, an oversized or unreadable archive, or a missing array.
+    """
+    if len(data) < _FRAME.size or len(data) > _MAX_FRAME_BYTES:
+        raise WireError(f"ToF frame of {len(data)} B")
+    magic, job = _FRAME.unpack_from(data)
+    if magic != _FRAME_MAGIC:
+        raise WireError(f"not a ToF frame (magic {magic!r})")
+    try:
+        with np.load(io.BytesIO(data[_FRAME.size :]), allow_pickle=False) as archive:
+            rgb: npt.NDArray[np.uint8] = archive["rgb"]
+            depth: npt.NDArray[np.float32] = archive["depth"]
+            pose = archive["world_T_camera"]
+            meta = json.loads(archive["meta"].tobytes())
+        intrinsics = CameraIntrinsics.from_dict(meta["intrinsics"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise WireError(f"unreadable ToF frame ({exc})") from exc
+    frame = TofFrame(
+        rgb=rgb,
+        depth=depth,
+        intrinsics=intrinsics,
+        world_T_camera=pose,
+        timestamp=float(meta["timestamp"]),
+    )
+    return job, frame
