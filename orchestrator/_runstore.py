@@ -1,0 +1,711 @@
+"""The run store: one folder per cycle, with a `run.json` record rewritten atomically.
+
+Layout (ARCHITECTURE.md, "Run store")::
+
+    runs/<run-id>/
+        run.json        the record below, rewritten atomically on every change
+        scan/           raw passes and references (ENVI BIL), ToF frame, cameras.json, truth/
+        scene/          the registered scene (save_scene) and registration.json
+        detect/ plan/   what `clutterscope detect --out` and `plan --out` write
+        rescan/         the after-action scan
+
+A run id is ``<UTC time>-<label>-<suffix>``, for example
+``20261214T151800Z-lemons-bags-s0-ab12``: it sorts by creation time, the label says what ran
+and the short random suffix keeps two runs started in the same second apart.
+
+`run.json` (schema 1; other modules and the report read these key names)::
+
+    {"schema": 1, "run_id", "label", "created", "updated",
+     "status": "running" | "succeeded" | "failed" | "stopped" | "interrupted", "cause",
+     "config", "versions", "drivers": {kind: {...}}, "scenario": {"name", "seed"} | null,
+     "transitions": [{"time", "elapsed_s", "from", "to", "reason"}],
+     "stages": {name: {"status": "running" | "completed" | "failed", "started", "seconds",
+                       ...stage fields}},
+     "results": {"auc_roc", "auc_pr", "exposed_before_px", "exposed_after_px",
+                 "exposure_change_pct", "pushes": [...], ...},
+     "events": [{"time", "kind", "message", ...}]}
+
+Every write goes to a temporary file in the run folder, is fsynced and then renamed over
+`run.json` (`os.replace`), so a process killed at any moment leaves the previous or the new
+record, never a torn one. `RunStore` methods are thread-safe: stages do heavy work in worker
+threads and may record from them.
+
+`EnviLineWriter` writes a raw pass as it streams: ENVI BIL uint16, one line at a time, the
+header rewritten every `header_every` lines and at close, so a killed run's partial pass opens
+with the lines written so far.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import datetime as dt
+import enum
+import json
+import logging
+import math
+import os
+import re
+import secrets
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path, PurePath
+from types import TracebackType
+from typing import Any, Literal, Self, get_args
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "FINAL_STATUSES",
+    "RUN_FILE",
+    "SCHEMA",
+    "EnviLineWriter",
+    "RunStatus",
+    "RunStore",
+    "RunStoreError",
+    "RunSummary",
+    "jsonable",
+    "list_runs",
+    "new_run_id",
+    "write_json_atomic",
+]
+
+logger = logging.getLogger(__name__)
+
+SCHEMA = 1
+"""Version of the `run.json` layout."""
+RUN_FILE = "run.json"
+"""The record's file name inside a run folder."""
+
+RunStatus = Literal["running", "succeeded", "failed", "stopped", "interrupted"]
+FINAL_STATUSES: frozenset[str] = frozenset(get_args(RunStatus)) - {"running"}
+"""Statuses `RunStore.finish` accepts."""
+
+_RESULT_DEFAULTS: dict[str, Any] = {
+    "auc_roc": None,
+    "auc_pr": None,
+    "exposed_before_px": None,
+    "exposed_after_px": None,
+    "exposure_change_pct": None,
+    "pushes": [],
+}
+_REQUIRED_KEYS = ("schema", "run_id", "status", "created", "stages", "results", "transitions")
+_LABEL_CHARS = re.compile(r"[^a-z0-9]+")
+_RUN_ID = re.compile(r"^\d{8}T\d{6}Z-")
+_FILE_MODE = 0o644
+
+
+class RunStoreError(RuntimeError):
+    """A run folder or its `run.json` is missing, unreadable or not a run record."""
+
+
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def _iso(moment: dt.datetime) -> str:
+    return moment.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _parse_iso(text: str) -> dt.datetime:
+    return dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
+
+
+def jsonable(value: Any) -> Any:
+    """`value` as plain JSON types: numpy scalars and arrays, paths, enums, dataclasses, times.
+
+    Non-finite floats become None (JSON has no NaN); mappings get string keys.
+
+    Raises:
+        TypeError: For a value with no JSON form (the message names its type).
+    """
+    if value is None or isinstance(value, bool | str | int):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, np.generic):
+        return jsonable(value.item())
+    if isinstance(value, np.ndarray):
+        return [jsonable(v) for v in value.tolist()]
+    if isinstance(value, enum.Enum):
+        return jsonable(value.value)
+    if isinstance(value, PurePath):
+        return str(value)
+    if isinstance(value, dt.datetime):
+        return _iso(value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return jsonable(dataclasses.asdict(value))
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | set | frozenset):
+        return [jsonable(v) for v in value]
+    raise TypeError(f"{type(value).__name__} has no JSON form for run.json")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    """Write `text` to `path` via a fsynced temporary file in the same folder and a rename."""
+    fd, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, _FILE_MODE)  # mkstemp makes 0600; the record is for everyone to read
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+    # The rename is durable only once the folder's entry is on disk too.
+    try:
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass  # some file systems refuse fsync on a folder; the rename has still happened
+    finally:
+        os.close(dir_fd)
+
+
+def write_json_atomic(path: Path, document: Any, *, indent: int | None = 1) -> None:
+    """Write `document` (made JSON-ready with `jsonable`) to `path` atomically."""
+    text = json.dumps(jsonable(document), indent=indent, allow_nan=False) + "\n"
+    _atomic_write_text(path, text)
+
+
+def _slug(label: str) -> str:
+    slug = _LABEL_CHARS.sub("-", label.lower()).strip("-")
+    return slug[:48].strip("-") or "run"
+
+
+def new_run_id(label: str, *, now: dt.datetime | None = None) -> str:
+    """A fresh run id: ``<UTC %Y%m%dT%H%M%SZ>-<label slug>-<4 hex digits>``."""
+    moment = (now or _now()).astimezone(dt.UTC)
+    return f"{moment:%Y%m%dT%H%M%SZ}-{_slug(label)}-{secrets.token_hex(2)}"
+
+
+class RunStore:
+    """One run's folder and its `run.json` record.
+
+    Use `RunStore.create` for a new run and `RunStore.open` for an existing one (the CLI's
+    runs list/show, a restarted daemon). Every change rewrites `run.json` atomically before
+    the method returns; all methods are thread-safe.
+
+    Args:
+        path: The run folder (holding `run.json`).
+        record: The parsed record.
+    """
+
+    def __init__(self, path: Path, record: dict[str, Any]) -> None:
+        self._path = path
+        self._record = record
+        self._lock = threading.RLock()
+        self._stage_clock: dict[str, float] = {}
+
+    # -- lifetime ---------------------------------------------------------------------------
+
+    @classmethod
+    def create(
+        cls,
+        root: Path,
+        *,
+        label: str,
+        config: Mapping[str, Any],
+        versions: Mapping[str, Any] | None = None,
+    ) -> RunStore:
+        """Create ``root/<run-id>/`` and its first `run.json` (status "running").
+
+        Args:
+            root: The runs folder (created if missing).
+            label: What runs, for the id and the record (e.g. ``"lemons-bags-s0"``).
+            config: The configuration the run uses (stored verbatim, JSON-ready).
+            versions: Software versions (package, plugins), stored verbatim; the installed
+                clutterscope's version when None.
+
+        Raises:
+            TypeError: If `config` or `versions` hold a value with no JSON form.
+        """
+        created = _now()
+        record: dict[str, Any] = {
+            "schema": SCHEMA,
+            "run_id": "",
+            "label": label,
+            "created": _iso(created),
+            "updated": _iso(created),
+            "status": "running",
+            "cause": None,
+            "config": jsonable(dict(config)),
+            "versions": jsonable(dict(versions) if versions is not None else _own_version()),
+            "drivers": {},
+            "scenario": None,
+            "transitions": [],
+            "stages": {},
+            "results": copy.deepcopy(_RESULT_DEFAULTS),
+            "events": [],
+        }
+        root.mkdir(parents=True, exist_ok=True)
+        for _ in range(16):
+            run_id = new_run_id(label, now=created)
+            path = root / run_id
+            try:
+                path.mkdir()
+            except FileExistsError:
+                continue  # the same second and suffix: draw another suffix
+            break
+        else:  # pragma: no cover - 16 collisions of a 16-bit suffix in one second
+            raise RunStoreError(f"{root}: could not find a free run id for {label!r}")
+        record["run_id"] = run_id
+        store = cls(path, record)
+        store._write()
+        logger.info("run %s created in %s", run_id, root)
+        return store
+
+    @classmethod
+    def open(cls, path: Path) -> RunStore:
+        """Open an existing run folder.
+
+        Raises:
+            RunStoreError: If there is no readable, schema-1 `run.json` in `path`.
+        """
+        return cls(path, _read_record(path))
+
+    # -- readback ---------------------------------------------------------------------------
+
+    @property
+    def path(self) -> Path:
+        """The run folder."""
+        return self._path
+
+    @property
+    def run_id(self) -> str:
+        """The run's id (its folder name)."""
+        return str(self._record["run_id"])
+
+    @property
+    def status(self) -> str:
+        """The run's status."""
+        with self._lock:
+            return str(self._record["status"])
+
+    @property
+    def record(self) -> dict[str, Any]:
+        """A deep copy of the current record."""
+        with self._lock:
+            return copy.deepcopy(self._record)
+
+    @property
+    def results(self) -> dict[str, Any]:
+        """A deep copy of the record's results."""
+        with self._lock:
+            return copy.deepcopy(self._record["results"])
+
+    def stage(self, name: str) -> dict[str, Any] | None:
+        """A copy of one stage's record, or None if it has not started."""
+        with self._lock:
+            entry = self._record["stages"].get(name)
+            return copy.deepcopy(entry) if entry is not None else None
+
+    def subdir(self, name: str) -> Path:
+        """The run's sub-folder `name` (e.g. "scan"), created if missing.
+
+        Raises:
+            ValueError: If `name` is empty, absolute or leaves the run folder.
+        """
+        part = PurePath(name)
+        if not name or part.is_absolute() or ".." in part.parts:
+            raise ValueError(f"{name!r} is not a folder name inside the run")
+        folder = self._path / part
+        folder.mkdir(parents=True, exist_ok=True)
+        return folder
+
+    # -- changes ----------------------------------------------------------------------------
+
+    def record_transition(self, old: object, new: object, reason: str = "") -> None:
+        """Append a state transition (enum members are recorded by name)."""
+        now = _now()
+        with self._lock:
+            elapsed = (now - _parse_iso(self._record["created"])).total_seconds()
+            self._record["transitions"].append(
+                {
+                    "time": _iso(now),
+                    "elapsed_s": round(elapsed, 3),
+                    "from": _state_name(old),
+                    "to": _state_name(new),
+                    "reason": reason,
+                }
+            )
+            self._write(now)
+
+    def stage_started(self, name: str) -> None:
+        """Mark stage `name` running (a rerun of a stage replaces its earlier record)."""
+        now = _now()
+        with self._lock:
+            self._record["stages"][name] = {
+                "status": "running",
+                "started": _iso(now),
+                "seconds": 0.0,
+            }
+            self._stage_clock[name] = time.monotonic()
+            self._write(now)
+
+    def stage_completed(self, name: str, **fields: Any) -> None:
+        """Mark stage `name` completed with its summary fields.
+
+        Raises:
+            RunStoreError: If the stage was not started (`stage_started`).
+            TypeError: If a field has no JSON form.
+        """
+        self._end_stage(name, "completed", fields)
+
+    def stage_failed(self, name: str, cause: str) -> None:
+        """Mark stage `name` failed with a one-line `cause` (started now if it was not)."""
+        with self._lock:
+            if name not in self._record["stages"]:
+                self.stage_started(name)
+            self._end_stage(name, "failed", {"cause": cause})
+
+    def set_results(self, **values: Any) -> None:
+        """Merge `values` into the record's results.
+
+        Raises:
+            TypeError: If a value has no JSON form.
+        """
+        converted = jsonable(values)
+        with self._lock:
+            self._record["results"].update(converted)
+            self._write()
+
+    def set_drivers(self, drivers: Mapping[str, Mapping[str, Any]]) -> None:
+        """Record the driver behind each device kind: ``{"arm": {"impl": "mock", ...}}``.
+
+        Kinds already recorded and not in `drivers` are kept.
+        """
+        converted = jsonable(drivers)
+        with self._lock:
+            self._record["drivers"].update(converted)
+            self._write()
+
+    def set_scenario(self, name: str, seed: int) -> None:
+        """Record the simulated scenario the run works on."""
+        with self._lock:
+            self._record["scenario"] = {"name": str(name), "seed": int(seed)}
+            self._write()
+
+    def add_event(self, kind: str, message: str, **fields: Any) -> None:
+        """Append a notable warning or note to the record's events."""
+        now = _now()
+        entry = {"time": _iso(now), "kind": kind, "message": message, **jsonable(fields)}
+        with self._lock:
+            self._record.setdefault("events", []).append(entry)
+            self._write(now)
+
+    def finish(self, status: str, cause: str | None = None) -> None:
+        """Set the final status ("succeeded", "failed", "stopped" or "interrupted").
+
+        Raises:
+            ValueError: For any other status.
+        """
+        if status not in FINAL_STATUSES:
+            raise ValueError(f"a run finishes as one of {sorted(FINAL_STATUSES)}, not {status!r}")
+        with self._lock:
+            self._record["status"] = status
+            self._record["cause"] = cause
+            self._write()
+        logger.info("run %s %s%s", self.run_id, status, f": {cause}" if cause else "")
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _end_stage(self, name: str, status: str, fields: Mapping[str, Any]) -> None:
+        converted = jsonable(fields)
+        now = _now()
+        with self._lock:
+            entry = self._record["stages"].get(name)
+            if entry is None:
+                raise RunStoreError(
+                    f"stage {name!r} ended ({status}) but was never started; "
+                    "call stage_started first"
+                )
+            started = self._stage_clock.pop(name, None)
+            if started is not None:
+                seconds = time.monotonic() - started
+            else:  # a record reopened after a restart: only the wall clock is left
+                seconds = (now - _parse_iso(entry["started"])).total_seconds()
+            entry.update(converted)
+            entry["status"] = status
+            entry["seconds"] = round(seconds, 3)
+            self._write(now)
+
+    def _write(self, now: dt.datetime | None = None) -> None:
+        with self._lock:
+            self._record["updated"] = _iso(now or _now())
+            text = json.dumps(self._record, indent=1, allow_nan=False) + "\n"
+            _atomic_write_text(self._path / RUN_FILE, text)
+
+
+def _own_version() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return {"clutterscope": version("clutterscope")}
+    except PackageNotFoundError:
+        return {"clutterscope": "unknown"}
+
+
+def _state_name(state: object) -> str:
+    if isinstance(state, enum.Enum):
+        return state.name
+    return str(state)
+
+
+def _read_record(path: Path) -> dict[str, Any]:
+    file = path / RUN_FILE
+    try:
+        record = json.loads(file.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise RunStoreError(f"{file}: no such file (not a run folder)") from exc
+    except (OSError, ValueError) as exc:
+        raise RunStoreError(f"{file}: unreadable run record ({exc})") from exc
+    if not isinstance(record, dict):
+        raise RunStoreError(f"{file}: expected a JSON object")
+    missing = [key for key in _REQUIRED_KEYS if key not in record]
+    if missing:
+        raise RunStoreError(f"{file}: not a run record (missing {', '.join(missing)})")
+    if record["schema"] != SCHEMA:
+        raise RunStoreError(f"{file}: run record schema {record['schema']!r}, expected {SCHEMA}")
+    return record
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """One line of `list_runs`.
+
+    Attributes:
+        run_id: The folder name.
+        path: The run folder.
+        label: The run's label (None when the record is unreadable).
+        created: Creation time, ISO 8601 UTC.
+        updated: Last change, ISO 8601 UTC.
+        status: The run's status.
+        cause: Why it failed or stopped.
+        scenario: ``{"name", "seed"}`` of a simulated run.
+        auc_roc: AUC of ROC of the detection, when measured.
+        exposure_change_pct: Change of the exposed anomaly pixels, %, when measured.
+        error: Why the record could not be read (the other fields are None then).
+    """
+
+    run_id: str
+    path: Path
+    label: str | None = None
+    created: str | None = None
+    updated: str | None = None
+    status: str | None = None
+    cause: str | None = None
+    scenario: dict[str, Any] | None = None
+    auc_roc: float | None = None
+    exposure_change_pct: float | None = None
+    error: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return jsonable(self)  # type: ignore[no-any-return]
+
+
+def list_runs(root: Path) -> list[RunSummary]:
+    """The runs under `root`, newest first.
+
+    Folders without a `run.json` are not runs and are left out; a folder whose `run.json`
+    cannot be read is listed with `error` set. A missing `root` has no runs.
+    """
+    if not root.is_dir():
+        return []
+    summaries = []
+    for folder in root.iterdir():
+        if not folder.is_dir() or not (folder / RUN_FILE).exists():
+            continue
+        try:
+            record = _read_record(folder)
+        except RunStoreError as exc:
+            summaries.append(RunSummary(folder.name, folder, error=str(exc)))
+            continue
+        results = record.get("results") or {}
+        summaries.append(
+            RunSummary(
+                run_id=str(record.get("run_id", folder.name)),
+                path=folder,
+                label=record.get("label"),
+                created=record.get("created"),
+                updated=record.get("updated"),
+                status=record.get("status"),
+                cause=record.get("cause"),
+                scenario=record.get("scenario"),
+                auc_roc=results.get("auc_roc"),
+                exposure_change_pct=results.get("exposure_change_pct"),
+            )
+        )
+
+    # Run ids start with their UTC creation time, so the folder name orders them; other
+    # folder names (renamed runs) sort by their creation time after the ids.
+    def key(summary: RunSummary) -> tuple[int, str]:
+        name = summary.path.name
+        return (1, name) if _RUN_ID.match(name) else (0, summary.created or "")
+
+    return sorted(summaries, key=key, reverse=True)
+
+
+class EnviLineWriter:
+    """Writes a raw pass (or a reference) as ENVI BIL uint16, one camera line at a time.
+
+    The data file grows as lines arrive and only the current line is in memory. The header
+    (written with `spectral.io.envi.write_envi_header`, atomically) carries the wavelengths
+    and is rewritten with the line count every `header_every` lines and at `close`, so a
+    process killed mid-pass leaves a readable file holding the lines up to the last rewrite.
+    BIL keeps each line contiguous on disk: a line is written as (bands, samples).
+
+    Args:
+        header: The ``.hdr`` path; the data goes to the same stem with ``.bil``.
+        wavelengths: Band centres, nm, one per band.
+        samples: Pixels per line.
+        description: The header's description.
+        header_every: Lines between header rewrites (>= 1).
+
+    Raises:
+        ValueError: If `header` does not end in ``.hdr``, or the wavelengths are not finite
+            and increasing.
+    """
+
+    def __init__(
+        self,
+        header: Path,
+        wavelengths: npt.ArrayLike,
+        *,
+        samples: int = 640,
+        description: str = "raw pushbroom lines",
+        header_every: int = 64,
+    ) -> None:
+        if header.suffix != ".hdr":
+            raise ValueError(f"{header}: an ENVI header path must end in .hdr")
+        waves = np.asarray(wavelengths, dtype=np.float64)
+        if waves.ndim != 1 or waves.size < 1 or not np.all(np.isfinite(waves)):
+            raise ValueError("wavelengths must be a non-empty 1-D array of finite values")
+        if waves.size > 1 and not np.all(np.diff(waves) > 0):
+            raise ValueError("wavelengths must increase")
+        if header_every < 1:
+            raise ValueError(f"header_every must be >= 1, got {header_every}")
+        self.header = header
+        self.data_file = header.with_suffix(".bil")
+        self.samples = int(samples)
+        self.bands = int(waves.size)
+        self.header_every = header_every
+        self._wavelengths = waves
+        self._description = description
+        self._lines = 0
+        self._file = open(self.data_file, "wb")
+        self._closed = False
+        self._write_header()
+
+    @property
+    def lines(self) -> int:
+        """Lines written so far."""
+        return self._lines
+
+    @property
+    def closed(self) -> bool:
+        """Whether `close` has run."""
+        return self._closed
+
+    def write(self, counts: npt.NDArray[np.uint16]) -> None:
+        """Append one line of raw counts, (samples, bands) = (640, 273) uint16.
+
+        Raises:
+            ValueError: On any other shape or dtype.
+            RuntimeError: After `close`.
+        """
+        if self._closed:
+            raise RuntimeError(f"{self.header}: the writer is closed; open a new one")
+        if not isinstance(counts, np.ndarray):
+            raise ValueError(f"a line must be a numpy array, got {type(counts).__name__}")
+        if counts.shape != (self.samples, self.bands):
+            raise ValueError(
+                f"a line must have shape ({self.samples}, {self.bands}), got {counts.shape}"
+            )
+        if counts.dtype != np.uint16:
+            raise ValueError(f"a line must be uint16, got {counts.dtype}")
+        # Little-endian on disk ("byte order = 0"). OpenCV's transpose of a (640, 273) uint16
+        # line takes a fifth of the time of numpy's strided copy (31 vs 174 us).
+        if sys.byteorder == "little":
+            self._file.write(cv2.transpose(counts).data)
+        else:
+            self._file.write(np.ascontiguousarray(counts.T, dtype="<u2").data)
+        self._lines += 1
+        if self._lines % self.header_every == 0:
+            self._file.flush()
+            self._write_header()
+
+    def write_block(self, block: npt.NDArray[np.uint16]) -> None:
+        """Append lines (n, samples, bands) one by one (a reference recorded at once)."""
+        if not isinstance(block, np.ndarray) or block.ndim != 3:
+            raise ValueError("a block must be an (n, samples, bands) numpy array")
+        for line in block:
+            self.write(line)
+
+    def close(self) -> Path:
+        """Flush and sync the data, write the final header; returns the header path."""
+        if self._closed:
+            return self.header
+        self._closed = True
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+        self._write_header()
+        return self.header
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def _write_header(self) -> None:
+        import spectral.io.envi as envi
+
+        metadata = {
+            "description": self._description,
+            "samples": self.samples,
+            "lines": self._lines,
+            "bands": self.bands,
+            "header offset": 0,
+            "data type": 12,  # uint16
+            "interleave": "bil",
+            "byte order": 0,
+            "wavelength units": "Nanometers",
+            "wavelength": [f"{w:.4f}" for w in self._wavelengths],
+        }
+        # write_envi_header writes in place; a temporary file and a rename keep the header
+        # whole for a reader at every moment. The temporary name matches no pass pattern.
+        fd, temp = tempfile.mkstemp(
+            prefix=f".{self.header.name}.", suffix=".tmp", dir=self.header.parent
+        )
+        try:
+            os.fchmod(fd, _FILE_MODE)
+        finally:
+            os.close(fd)
+        try:
+            envi.write_envi_header(temp, metadata)
+            os.replace(temp, self.header)
+        except BaseException:
+            Path(temp).unlink(missing_ok=True)
+            raise

@@ -1,0 +1,329 @@
+"""The run store: run.json rewritten atomically, run listing, and the streaming ENVI writer."""
+
+from __future__ import annotations
+
+import enum
+import json
+import re
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import spectral.io.envi as envi
+
+from clutterscope.orchestrator import _runstore
+from clutterscope.orchestrator._runstore import (
+    RUN_FILE,
+    EnviLineWriter,
+    RunStore,
+    RunStoreError,
+    jsonable,
+    list_runs,
+    new_run_id,
+)
+from clutterscope.perception import open_envi
+
+WAVELENGTHS = np.linspace(400.0, 1000.0, 273)
+SCHEMA_KEYS = {
+    "schema",
+    "run_id",
+    "label",
+    "created",
+    "updated",
+    "status",
+    "cause",
+    "config",
+    "versions",
+    "drivers",
+    "scenario",
+    "transitions",
+    "stages",
+    "results",
+    "events",
+}
+
+
+class State(enum.Enum):
+    IDLE = "idle"
+    PREPARING = "preparing"
+
+
+def read(run: RunStore) -> dict:
+    return json.loads((run.path / RUN_FILE).read_text())
+
+
+def line(value: int) -> np.ndarray:
+    rng = np.random.default_rng(value)
+    return rng.integers(0, 4096, (640, 273), dtype=np.uint16)
+
+
+def test_create_writes_a_schema_one_record_in_a_folder_named_by_the_run_id(tmp_path):
+    run = RunStore.create(tmp_path, label="lemons-bags s0", config={"cycle": {"pushes": 3}})
+    record = read(run)
+    assert set(record) == SCHEMA_KEYS
+    assert record["schema"] == 1 and record["status"] == "running" and record["cause"] is None
+    assert record["run_id"] == run.path.name == run.run_id
+    assert re.fullmatch(r"\d{8}T\d{6}Z-lemons-bags-s0-[0-9a-f]{4}", run.run_id)
+    assert record["config"] == {"cycle": {"pushes": 3}}
+    assert set(record["versions"]) == {"clutterscope"}
+    given = RunStore.create(tmp_path, label="x", config={}, versions={"rx": "1.0"})
+    assert read(given)["versions"] == {"rx": "1.0"}
+    assert record["results"] == {
+        "auc_roc": None,
+        "auc_pr": None,
+        "exposed_before_px": None,
+        "exposed_after_px": None,
+        "exposure_change_pct": None,
+        "pushes": [],
+    }
+    assert record["created"].endswith("Z")
+
+
+def test_run_ids_sort_by_time_and_differ_within_one_second():
+    ids = {new_run_id("a") for _ in range(50)}
+    assert len(ids) > 40  # a 16-bit suffix: a clash among 50 draws is rare, 10 are not
+    import datetime as dt
+
+    early = new_run_id("zzz", now=dt.datetime(2026, 12, 14, 15, 18, tzinfo=dt.UTC))
+    late = new_run_id("aaa", now=dt.datetime(2026, 12, 14, 15, 19, tzinfo=dt.UTC))
+    assert early.startswith("20261214T151800Z-zzz-")
+    assert sorted([late, early]) == [early, late]
+
+
+def test_stages_transitions_results_and_finish_are_recorded(tmp_path):
+    run = RunStore.create(tmp_path, label="t", config={})
+    run.record_transition(State.IDLE, State.PREPARING, "start")
+    run.stage_started("prepare")
+    assert read(run)["stages"]["prepare"]["status"] == "running"
+    run.stage_completed("prepare", lines=np.int64(100), mean=np.float32(63.5))
+    run.stage_started("scan")
+    run.stage_failed("scan", "DriverTimeoutError: the rail did not start")
+    run.set_results(auc_roc=np.float64(0.9), curve=np.arange(3), missing=float("nan"))
+    run.set_drivers({"arm": {"impl": "mock"}, "rail": {"impl": "mock"}})
+    run.set_scenario("lemons-bags", np.int64(0))
+    run.add_event("push.fewer_plans", "1 safe plan for 3 pushes", safe=1)
+    run.finish("failed", "scan failed")
+    record = read(run)
+    (transition,) = record["transitions"]
+    assert transition["from"] == "IDLE" and transition["to"] == "PREPARING"
+    assert transition["reason"] == "start" and transition["elapsed_s"] >= 0
+    prepare = record["stages"]["prepare"]
+    assert prepare["status"] == "completed" and prepare["lines"] == 100
+    assert prepare["mean"] == 63.5 and prepare["seconds"] >= 0
+    scan = record["stages"]["scan"]
+    assert scan["status"] == "failed" and "rail did not start" in scan["cause"]
+    assert record["results"]["auc_roc"] == 0.9
+    assert record["results"]["curve"] == [0, 1, 2]
+    assert record["results"]["missing"] is None  # JSON has no NaN
+    assert record["drivers"]["arm"] == {"impl": "mock"}
+    assert record["scenario"] == {"name": "lemons-bags", "seed": 0}
+    assert record["events"][0]["kind"] == "push.fewer_plans"
+    assert record["status"] == "failed" and record["cause"] == "scan failed"
+    assert record["updated"] >= record["created"]
+
+
+def test_misuse_is_refused_with_a_clear_error(tmp_path):
+    run = RunStore.create(tmp_path, label="t", config={})
+    with pytest.raises(RunStoreError, match="never started"):
+        run.stage_completed("detect")
+    with pytest.raises(ValueError, match="finishes as one of"):
+        run.finish("running")
+    with pytest.raises(TypeError, match="object has no JSON form"):
+        run.set_results(thing=object())
+    with pytest.raises(ValueError, match="not a folder name"):
+        run.subdir("../elsewhere")
+    assert run.subdir("scan/truth").is_dir()
+    # Nothing half-done reached the record.
+    assert "thing" not in read(run)["results"]
+
+
+def test_jsonable_converts_numpy_paths_enums_and_dataclasses(tmp_path):
+    from dataclasses import dataclass
+
+    @dataclass
+    class Point:
+        x: float
+        where: Path
+
+    value = {
+        1: np.array([[1.5, np.inf]]),
+        "e": State.IDLE,
+        "p": Point(np.float32(2.0), tmp_path),
+        "t": (np.bool_(True), {np.int16(3)}),
+    }
+    assert jsonable(value) == {
+        "1": [[1.5, None]],
+        "e": "idle",
+        "p": {"x": 2.0, "where": str(tmp_path)},
+        "t": [True, [3]],
+    }
+
+
+def test_a_reader_never_sees_a_torn_run_json_while_it_is_rewritten(tmp_path):
+    run = RunStore.create(tmp_path, label="t", config={"big": list(range(2000))})
+    stop = threading.Event()
+    reads: list[int] = []
+    failures: list[Exception] = []
+
+    def reader() -> None:
+        while not stop.is_set():
+            try:
+                reads.append(len(json.loads((run.path / RUN_FILE).read_text())["results"]))
+            except Exception as exc:  # any torn read is a failure of the test
+                failures.append(exc)
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    try:
+        for k in range(200):
+            run.set_results(**{f"k{k}": list(range(50))})
+    finally:
+        stop.set()
+        thread.join()
+    assert not failures
+    assert len(reads) > 10
+    assert not [p.name for p in run.path.iterdir() if p.name != RUN_FILE]
+
+
+def test_a_write_that_dies_before_the_rename_leaves_the_previous_record(tmp_path, monkeypatch):
+    run = RunStore.create(tmp_path, label="t", config={})
+    run.set_results(auc_roc=0.5)
+
+    def killed(src, dst):
+        raise OSError("killed before the rename")
+
+    monkeypatch.setattr(_runstore.os, "replace", killed)
+    with pytest.raises(OSError, match="killed"):
+        run.set_results(auc_roc=0.9)
+    monkeypatch.undo()
+    assert read(run)["results"]["auc_roc"] == 0.5
+    assert [p.name for p in run.path.iterdir()] == [RUN_FILE]
+
+
+def test_concurrent_writers_from_threads_all_land(tmp_path):
+    run = RunStore.create(tmp_path, label="t", config={})
+
+    def work(k: int) -> None:
+        run.set_results(**{f"t{k}": k})
+        run.add_event("note", f"thread {k}")
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(16)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    record = read(run)
+    assert all(record["results"][f"t{k}"] == k for k in range(16))
+    assert len(record["events"]) == 16
+
+
+def test_open_continues_a_run_and_refuses_what_is_not_one(tmp_path):
+    run = RunStore.create(tmp_path, label="t", config={"a": 1})
+    run.stage_started("scan")
+    again = RunStore.open(run.path)
+    assert again.run_id == run.run_id and again.stage("scan")["status"] == "running"
+    # A restarted daemon ends the stage the dead process left running.
+    again.stage_failed("scan", "interrupted")
+    again.finish("interrupted", "daemon restarted")
+    assert read(run)["status"] == "interrupted"
+    assert read(run)["stages"]["scan"]["status"] == "failed"
+    with pytest.raises(RunStoreError, match="no such file"):
+        RunStore.open(tmp_path / "nothing")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / RUN_FILE).write_text('{"schema": 1, "run_')
+    with pytest.raises(RunStoreError, match="unreadable"):
+        RunStore.open(tmp_path / "bad")
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / RUN_FILE).write_text(json.dumps({"schema": 7}))
+    with pytest.raises(RunStoreError, match="missing"):
+        RunStore.open(tmp_path / "old")
+
+
+def test_list_runs_is_newest_first_and_lists_a_corrupt_record_with_its_error(tmp_path):
+    import datetime as dt
+
+    first = RunStore.create(tmp_path, label="first", config={})
+    second = RunStore.create(tmp_path, label="second", config={})
+    # Creation within one second: give the first an earlier id as a real run would have.
+    older = tmp_path / new_run_id("first", now=dt.datetime(2020, 1, 1, tzinfo=dt.UTC))
+    first.path.rename(older)
+    second.set_results(auc_roc=0.8, exposure_change_pct=12.5)
+    second.finish("succeeded")
+    broken = tmp_path / new_run_id("broken", now=dt.datetime(2030, 1, 1, tzinfo=dt.UTC))
+    broken.mkdir()
+    (broken / RUN_FILE).write_text("{")
+    (tmp_path / "cell-detection").mkdir()  # not a run: no run.json
+    runs = list_runs(tmp_path)
+    assert [r.path for r in runs] == [broken, second.path, older]
+    by_path = {r.path: r for r in runs}
+    assert set(by_path) == {broken, second.path, older}
+    assert by_path[broken].error and "unreadable" in by_path[broken].error
+    done = by_path[second.path]
+    assert done.status == "succeeded" and done.auc_roc == 0.8 and done.exposure_change_pct == 12.5
+    assert done.error is None and done.label == "second"
+    assert json.dumps(done.to_dict())
+    assert list_runs(tmp_path / "missing") == []
+
+
+def test_envi_writer_leaves_a_partial_pass_readable_with_the_lines_so_far(tmp_path):
+    header = tmp_path / "pass_0.hdr"
+    writer = EnviLineWriter(header, WAVELENGTHS, header_every=16)
+    try:
+        for k in range(40):
+            writer.write(line(k))
+        # Killed here: the header promises the 32 lines of the last rewrite, the data has 40.
+        image = envi.open(str(header))
+        assert (image.nrows, image.ncols, image.nbands) == (32, 640, 273)
+        np.testing.assert_allclose(
+            [float(w) for w in image.metadata["wavelength"]], WAVELENGTHS, atol=1e-4
+        )
+        data = np.asarray(image.load())  # (lines, samples, bands)
+        for k in (0, 17, 31):
+            np.testing.assert_array_equal(data[k], line(k))
+        assert open_envi(header).lines == 32
+    finally:
+        assert writer.close() == header
+    final = envi.open(str(header))
+    assert final.nrows == 40
+    np.testing.assert_array_equal(np.asarray(final.load())[39], line(39))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pass_0.bil", "pass_0.hdr"]
+
+
+def test_envi_writer_stores_bil_lines_as_bands_by_samples(tmp_path):
+    header = tmp_path / "white.hdr"
+    block = np.stack([line(k) for k in range(3)])
+    with EnviLineWriter(header, WAVELENGTHS, description="white reference") as writer:
+        writer.write_block(block)
+    raw = open_envi(header)
+    assert raw.lines == 3 and raw.samples == 640 and raw.bands == 273
+    window = np.asarray(raw.window(0, 3))  # (lines, bands, samples), as BIL lies on disk
+    np.testing.assert_array_equal(window, block.transpose(0, 2, 1))
+    assert envi.open(str(header)).metadata["description"] == "white reference"
+
+
+@pytest.mark.parametrize(
+    ("counts", "message"),
+    [
+        (np.zeros((273, 640), np.uint16), r"shape \(640, 273\)"),
+        (np.zeros((640, 273), np.float32), "must be uint16"),
+        (np.zeros((640, 272), np.uint16), r"shape \(640, 273\)"),
+        ([[0] * 273] * 640, "numpy array"),
+    ],
+)
+def test_envi_writer_rejects_a_line_of_the_wrong_shape_or_type(tmp_path, counts, message):
+    writer = EnviLineWriter(tmp_path / "pass_0.hdr", WAVELENGTHS)
+    writer.write(line(0))
+    with pytest.raises(ValueError, match=message):
+        writer.write(counts)
+    assert writer.lines == 1
+    writer.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        writer.write(line(1))
+
+
+def test_envi_writer_refuses_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match=r"\.hdr"):
+        EnviLineWriter(tmp_path / "pass_0.bil", WAVELENGTHS)
+    with pytest.raises(ValueError, match="increase"):
+        EnviLineWriter(tmp_path / "pass_0.hdr", WAVELENGTHS[::-1])
