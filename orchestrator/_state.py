@@ -1,0 +1,170 @@
+"""The cycle state machine: the states, one transition table, and the machine that keeps it.
+
+```
+          start                        (each stage's state, in order)
+  IDLE ─────────> PREPARING ─> SCANNING ─> REGISTERING ─> DETECTING ─> PLANNING
+   ^                                                                      │
+   │   REPORTING <─ RESCANNING <─ PUSHING <───────────────────────────────┘
+   │      │
+   └──────┘ done; stop and abort also end in IDLE (the run says stopped / failed)
+
+  any working state ──pause──> PAUSED ──resume──> the state it paused in
+  any working state ──fault──> FAULTED ──reset──> IDLE
+  any state ──────────estop──> ESTOPPED ──reset──> IDLE      (latched until reset)
+```
+
+Verbs (`start`, `pause`, `resume`, `stop`, `abort`, `estop`, `reset`) are the daemon's;
+this module only knows which moves are legal. An illegal one raises `TransitionError`.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from ._errors import TransitionError
+
+__all__ = [
+    "STAGE_STATES",
+    "TRANSITIONS",
+    "WORKING_STATES",
+    "CycleState",
+    "StateMachine",
+    "Transition",
+]
+
+logger = logging.getLogger("clutterscope.orchestrator.transitions")
+
+
+class CycleState(enum.StrEnum):
+    """The states of the cycle state machine (ARCHITECTURE.md)."""
+
+    IDLE = "IDLE"
+    PREPARING = "PREPARING"
+    SCANNING = "SCANNING"
+    REGISTERING = "REGISTERING"
+    DETECTING = "DETECTING"
+    PLANNING = "PLANNING"
+    PUSHING = "PUSHING"
+    RESCANNING = "RESCANNING"
+    REPORTING = "REPORTING"
+    PAUSED = "PAUSED"
+    FAULTED = "FAULTED"
+    ESTOPPED = "ESTOPPED"
+
+
+S = CycleState
+
+STAGE_STATES: dict[str, CycleState] = {
+    "prepare": S.PREPARING,
+    "scan": S.SCANNING,
+    "register": S.REGISTERING,
+    "detect": S.DETECTING,
+    "plan": S.PLANNING,
+    "push": S.PUSHING,
+    "rescan": S.RESCANNING,
+    "report": S.REPORTING,
+}
+"""The state each cycle stage runs in."""
+
+WORKING_STATES: frozenset[CycleState] = frozenset(STAGE_STATES.values())
+"""States in which a cycle is running."""
+
+_ORDER = list(STAGE_STATES.values())
+# Every working state may pause, fault, be stopped or aborted (to IDLE) and be e-stopped.
+_INTERRUPTS = {S.PAUSED, S.FAULTED, S.IDLE, S.ESTOPPED}
+
+TRANSITIONS: dict[CycleState, frozenset[CycleState]] = {
+    S.IDLE: frozenset({S.PREPARING, S.ESTOPPED}),
+    **{
+        state: frozenset(({_ORDER[i + 1]} if i + 1 < len(_ORDER) else set()) | _INTERRUPTS)
+        for i, state in enumerate(_ORDER)
+    },
+    # Resume goes back to the working state the cycle paused in (checked by the machine).
+    S.PAUSED: frozenset(WORKING_STATES | {S.IDLE, S.FAULTED, S.ESTOPPED}),
+    S.FAULTED: frozenset({S.IDLE, S.ESTOPPED}),
+    S.ESTOPPED: frozenset({S.IDLE}),
+}
+"""The one transition table: state -> the states it may move to."""
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One state change.
+
+    Attributes:
+        old: The state left.
+        new: The state entered.
+        reason: Why (a verb, a stage finishing, a fault's cause).
+        time: Wall-clock time, s since the epoch.
+    """
+
+    old: CycleState
+    new: CycleState
+    reason: str
+    time: float
+
+
+Listener = Callable[[Transition], None]
+
+
+class StateMachine:
+    """Keeps the current state and allows only the table's transitions.
+
+    Args:
+        listeners: Called with every transition, in order (log, publish, run record). A
+            listener that raises is logged and skipped: observers never block a transition.
+    """
+
+    def __init__(self, listeners: list[Listener] | None = None) -> None:
+        self._state = CycleState.IDLE
+        self._paused_from: CycleState | None = None
+        self.listeners: list[Listener] = list(listeners or [])
+
+    def __repr__(self) -> str:
+        return f"StateMachine({self._state.value})"
+
+    @property
+    def state(self) -> CycleState:
+        """The current state."""
+        return self._state
+
+    @property
+    def paused_from(self) -> CycleState | None:
+        """The working state a pause interrupted, while PAUSED."""
+        return self._paused_from
+
+    def can(self, new: CycleState) -> bool:
+        """Whether moving to `new` is legal now."""
+        if new not in TRANSITIONS[self._state]:
+            return False
+        if self._state is S.PAUSED and new in WORKING_STATES:
+            return new is self._paused_from
+        return True
+
+    def transition(self, new: CycleState, reason: str) -> Transition:
+        """Move to `new`.
+
+        Raises:
+            TransitionError: If the table does not allow it (resuming into another stage
+                than the paused one included).
+        """
+        old = self._state
+        if not self.can(new):
+            allowed = ", ".join(sorted(s.value for s in TRANSITIONS[old]))
+            raise TransitionError(
+                f"{old.value} -> {new.value} is not allowed (from {old.value}: {allowed})"
+            )
+        self._paused_from = old if new is S.PAUSED else None
+        self._state = new
+        change = Transition(old, new, reason, time.time())
+        logger.info("%s -> %s (%s)", old.value, new.value, reason)
+        for listener in self.listeners:
+            try:
+                listener(change)
+            except Exception:  # an observer must not affect the machine
+                logger.exception("transition listener %r failed", listener)
+        return change
