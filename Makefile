@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.clutterscope-installed
 TORCH  ?= torch==2.13.0
 PACKAGES := orchestrator plugins drivers perception detectors planners sim
 
-.PHONY: all demo test lint format typecheck-view clean
+.PHONY: all demo test lint format typecheck-view browser clean
 
 all: test
 
@@ -39,7 +39,15 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-test: lint
+# The report test loads report.html in Debian's headless chromium; install it when missing
+# (root only: elsewhere the test skips and says how to install it).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else echo "chromium missing and not root: the browser check of report.html will skip"; fi; }
+
+test: lint browser
 	$(BIN)/python -m pytest
 
 demo: $(STAMP)

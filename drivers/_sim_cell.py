@@ -68,7 +68,7 @@ import math
 from contextlib import AsyncExitStack
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -98,10 +98,10 @@ from ._mock_lamp import MockLamp, MockLampConfig
 from ._mock_pushbroom import MockPushbroom, MockPushbroomConfig
 from ._mock_rail import MockRail, MockRailConfig
 from ._mock_tof import MockTof, MockTofConfig
-from ._protocol import DeviceKind, TofFrame
+from ._protocol import DeviceKind, LampState, RailReadback, TofFrame
 from ._ur3e import IkStatus, Ur3eKinematics
 
-__all__ = ["CellGeometry", "ScanPose", "SimulatedCell"]
+__all__ = ["CellFollower", "CellGeometry", "ScanPose", "SimulatedCell"]
 
 logger = logging.getLogger(__name__)
 
@@ -115,6 +115,28 @@ _KINDS: tuple[DeviceKind, ...] = ("lamp", "rail", "pushbroom", "tof", "arm")
 _TIP_LEVER = 0.95
 # Spacing, in metres, of the tip path handed to the physics.
 _TIP_STEP = 0.001
+
+
+@runtime_checkable
+class CellFollower(Protocol):
+    """Where the rail and the arm are when other processes drive them (split driver nodes).
+
+    A cell whose pushbroom or ToF is served by its own process renders from the rail and arm
+    that the other nodes report, not from its own idle mocks.
+    """
+
+    @property
+    def rail(self) -> RailReadback:
+        """The real rail's readback (its position and whether it moves)."""
+        ...
+
+    def base_T_tool(self) -> FloatArray:  # noqa: N802 -- frames naming
+        """The real arm's flange pose in its base frame, (4, 4)."""
+        ...
+
+    def lamp_state(self) -> LampState:
+        """The real lamp's state (the light the cameras see)."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -273,6 +295,8 @@ class SimulatedCell:
         faults: Fault knobs per device kind ("lamp", "rail", "pushbroom", "tof", "arm").
         geometry: The cell's transforms.
         lamp_time_constant: Lamp warm-up time constant, s (the simulation's by default).
+        follow: Where the rail and arm really are, when other processes serve them: the
+            pushbroom streams while that rail moves and both cameras render from that pose.
 
     Raises:
         KeyError: Unknown scenario.
@@ -289,7 +313,9 @@ class SimulatedCell:
         faults: dict[str, FaultConfig] | None = None,
         geometry: CellGeometry | None = None,
         lamp_time_constant: float = LAMP_WARMUP_TIME_CONSTANT,
+        follow: CellFollower | None = None,
     ) -> None:
+        self._follow = follow
         faults = dict(faults or {})
         unknown = sorted(set(faults) - set(_KINDS))
         if unknown:
@@ -330,7 +356,7 @@ class SimulatedCell:
                 seed=seed,
                 faults=faults.get("pushbroom", FaultConfig()),
             ),
-            rail=self.rail,
+            rail=follow.rail if follow is not None else self.rail,
             clock=self.clock,
             line_renderer=self._render_line,
             # The sensor's own dark frames: its fixed pattern, as the raw lines carry it.
@@ -386,11 +412,34 @@ class SimulatedCell:
         """Close the physics world of a cell that was never entered (idempotent)."""
         self.world.close()
 
+    def load_scenario(self, scenario: str, seed: int) -> None:
+        """Replace the pile with a freshly settled one of `scenario` and `seed`.
+
+        The devices keep their state (the arm where it is, the rail homed or not, the lamp
+        warm): this is putting a new pile on the table, not a new cell. Call it with the
+        devices idle.
+
+        Raises:
+            KeyError: Unknown scenario.
+        """
+        world = PileWorld(scenario, seed)
+        old, self.world = self.world, world
+        old.close()
+        self._line_rng = np.random.default_rng([seed, 2])
+        self._tof_rng = np.random.default_rng([seed, 1])
+
     # -- poses ------------------------------------------------------------------------------
 
     def world_T_camera(self) -> FloatArray:  # noqa: N802 -- frames naming
         """Where the cameras are now, from the rail and the arm, (4, 4)."""
+        if self._follow is not None:
+            return self.geometry.world_T_camera(
+                self._follow.rail.position, self._follow.base_T_tool()
+            )
         return self.geometry.world_T_camera(self.rail.position, self.arm.base_T_tool)
+
+    def _flange(self) -> FloatArray:
+        return self._follow.base_T_tool() if self._follow is not None else self.arm.base_T_tool
 
     def joints_for(
         self, base_T_tool: npt.ArrayLike, seed: npt.ArrayLike | None = None
@@ -425,13 +474,13 @@ class SimulatedCell:
         # position; the arm holds still during a pass and the lamp's state half an exposure
         # later differs by ~1e-4 of its warm-up, so both are read as they are now.
         del timestamp
-        state = self.lamp.state
-        pose = self.geometry.world_T_camera(rail_position, self.arm.base_T_tool)
+        state = self._follow.lamp_state() if self._follow is not None else self.lamp.state
+        pose = self.geometry.world_T_camera(rail_position, self._flange())
         warm = state.warm_fraction if state.on else -1.0  # negative: lamp off, dark counts
         return render_line(self.world, pose, self.sensor, warm_fraction=warm, rng=self._line_rng)
 
     def _render_frame(self) -> TofFrame:
-        state = self.lamp.state
+        state = self._follow.lamp_state() if self._follow is not None else self.lamp.state
         pose = self.world_T_camera()
         # The simulation has no lamp-off colour model; with the lamp off the room lights stand
         # in, at the nominal white balance.

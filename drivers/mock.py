@@ -23,11 +23,12 @@ from ._mock_tof import FrameRenderer, MockTof, MockTofConfig
 from ._synthetic import FlatLineRenderer, FlatTofRenderer
 
 if TYPE_CHECKING:
-    from ._sim_cell import CellGeometry, ScanPose, SimulatedCell
+    from ._sim_cell import CellFollower, CellGeometry, ScanPose, SimulatedCell
 
 __all__ = [
     "HOME_JOINTS",
     "MOCK_DRIVERS",
+    "CellFollower",
     "CellGeometry",
     "FlatLineRenderer",
     "FlatTofRenderer",
@@ -49,7 +50,7 @@ __all__ = [
     "SimulatedCell",
 ]
 
-_SIM_CELL_NAMES = frozenset({"CellGeometry", "ScanPose", "SimulatedCell"})
+_SIM_CELL_NAMES = frozenset({"CellFollower", "CellGeometry", "ScanPose", "SimulatedCell"})
 
 MOCK_DRIVERS: tuple[type[MockDevice], ...] = (MockLamp, MockRail, MockPushbroom, MockTof, MockArm)
 """The mock driver classes, one per kind, for `clutterscope_drivers()`."""

@@ -46,6 +46,7 @@ __all__ = [
     "RpcHandler",
     "Subscription",
     "dumps",
+    "tune_allocator",
 ]
 
 logger = logging.getLogger(__name__)
@@ -63,6 +64,30 @@ JSON = "application/json"
 BINARY = "application/octet-stream"
 
 T = TypeVar("T")
+
+
+def tune_allocator() -> None:
+    """Keep freed line-sized buffers in the process heap (glibc only; a no-op elsewhere).
+
+    glibc returns each freed 350 KB pushbroom buffer to the kernel, so the next line's
+    buffers fault their pages in again: 155 page faults and ~0.4 ms of a driver node's time
+    per line (benchmarks/bench_line_stream.py). Raising the mmap and trim thresholds keeps
+    them in the heap. The daemon and driver-node commands call this at start.
+    """
+    import ctypes
+    import ctypes.util
+    import sys
+
+    name = ctypes.util.find_library("c")
+    if not sys.platform.startswith("linux") or name is None:
+        return
+    try:
+        libc = ctypes.CDLL(name)
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's <malloc.h> parameter numbers
+        libc.mallopt(m_mmap_threshold, 4 << 20)
+        libc.mallopt(m_trim_threshold, 256 << 20)
+    except (OSError, AttributeError) as exc:  # not glibc (musl has no mallopt)
+        logger.debug("mallopt not available: %s", exc)
 
 
 def _jsonable(value: Any) -> Any:

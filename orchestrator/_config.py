@@ -256,6 +256,8 @@ class SimulationConfig(_Model):
     """Seed of the pile and of the sensor noise."""
     time_scale: float = Field(default=0.0, ge=0.0)
     """Simulated seconds per wall second; 0 runs as fast as possible."""
+    lamp_time_constant: float | None = Field(default=None, gt=0.0)
+    """The QTH lamp's warm-up time constant, s; None keeps the simulation's (300 s)."""
 
 
 class CycleConfig(_Model):

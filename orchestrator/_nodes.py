@@ -159,6 +159,8 @@ class DriverNode:
         self._state_pub = bus.publisher(bus.key(name, "state"))
         self._snapshot: dict[str, Any] = {}
         self._started = time.time()
+        self._rail_target: float | None = None
+        self._rail_sample: tuple[float, float] | None = None  # (time, position) of last state
         self._log = logging.LoggerAdapter(logger, {"node": name})
 
     def __repr__(self) -> str:
@@ -175,6 +177,8 @@ class DriverNode:
             self.bus.serve_value(self.bus.key(self.name, "state"), lambda: self._snapshot)
             publisher = asyncio.create_task(self._publish_state(), name=f"{self.name}-state")
             self._stack.push_async_callback(self._cancel, publisher)
+            watchdog = asyncio.create_task(self._watch_orchestrator(), name=f"{self.name}-dog")
+            self._stack.push_async_callback(self._cancel, watchdog)
             self.bus.declare_token(self.bus.key(self.name, "alive", self.kind, PROTOCOL_VERSION))
         except BaseException:
             await self._stack.aclose()
@@ -205,18 +209,29 @@ class DriverNode:
     def _state(self) -> dict[str, Any]:
         dev: Any = self.device
         state: dict[str, Any] = {"kind": self.kind, "time": time.time()}
-        if isinstance(dev, Lamp):
+        # By kind, not isinstance: runtime Protocol checks cost ~0.2 ms, 50 times a second.
+        if self.kind == "lamp":
             s = dev.state
             state |= {"on": s.on, "warm_fraction": s.warm_fraction, "warm": s.warm}
-        elif isinstance(dev, Rail):
+        elif self.kind == "rail":
+            now, position = time.time(), dev.position
+            velocity = 0.0
+            if dev.moving and self._rail_sample is not None and now > self._rail_sample[0]:
+                velocity = (position - self._rail_sample[1]) / (now - self._rail_sample[0])
+            self._rail_sample = (now, position)
+            # Position, velocity (wall-clock m/s) and target let a follower in another process
+            # interpolate the carriage between publications (the split simulated cell).
             state |= {
-                "position": dev.position,
+                "time": now,
+                "position": position,
+                "velocity": velocity,
+                "target": self._rail_target if dev.moving else None,
                 "moving": dev.moving,
                 "homed": dev.homed,
                 "limits": list(dev.limits),
                 "max_speed": dev.max_speed,
             }
-        elif isinstance(dev, Arm):
+        elif self.kind == "arm":
             state |= {
                 "joints": np.asarray(dev.joints).tolist(),
                 "base_T_tool": np.asarray(dev.base_T_tool).tolist(),
@@ -240,6 +255,25 @@ class DriverNode:
                 previous = {k: v for k, v in snapshot.items() if k != "time"}
                 self._state_pub.put(dumps(snapshot))
                 last_sent = now
+
+    async def _watch_orchestrator(self) -> None:
+        """Stop the device when the orchestrator that commands it leaves the bus.
+
+        A daemon that dies mid-move cannot run its backstop; its liveliness token going is
+        the node's cue to bring the device to rest itself.
+        """
+        tokens = self.bus.watch_liveliness(self.bus.key("orchestrator", "alive", "**"))
+        async for _key, alive in tokens:
+            if alive or not isinstance(self.device, Stoppable):
+                continue
+            self._log.warning("%s: the orchestrator left the bus; stopping the device", self.name)
+            try:
+                async with asyncio.timeout(2.0):
+                    await self.device.stop(success=False)
+            except (DriverError, TimeoutError, RuntimeError) as exc:
+                self._log.error(
+                    "%s: stopping after the orchestrator left failed: %s", self.name, exc
+                )
 
     # -- jobs ----------------------------------------------------------------------------
 
@@ -268,7 +302,10 @@ class DriverNode:
             except Exception as exc:  # reported as the job's failure; the node keeps serving
                 error = describe_error(exc)
                 record.update(status="failed", **error)
-                self._log.warning("%s %s job %d failed: %s", self.name, operation, job, exc)
+                if isinstance(exc, DriverError):
+                    self._log.warning("%s %s job %d failed: %s", self.name, operation, job, exc)
+                else:  # not the device refusing: a bug or an environment failure
+                    self._log.exception("%s %s job %d failed", self.name, operation, job)
                 self._snapshot = self._state()
                 self._event(operation, "failed", job=job, state=self._snapshot, **error)
             else:
@@ -360,10 +397,12 @@ class DriverNode:
 
     def _rail_verbs(self, rail: Rail) -> dict[str, RpcHandler]:
         async def home(p: _Timeout) -> dict[str, Any]:
+            self._rail_target = 0.0
             await rail.home(timeout=p.timeout)
             return {"position": rail.position}
 
         async def move_to(p: _MoveTo) -> dict[str, Any]:
+            self._rail_target = p.position
             await rail.move_to(p.position, p.speed, timeout=p.timeout)
             return {"position": rail.position}
 

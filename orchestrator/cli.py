@@ -91,11 +91,25 @@ def _build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--json", action="store_true", help="print one JSON object")
     detect.set_defaults(handler=_cmd_detect)
 
-    evaluate = commands.add_parser("evaluate", help="score many scenes and report their AUCs")
-    evaluate.add_argument("sources", type=Path, nargs="+", metavar="DIR_OR_FILES")
+    evaluate = commands.add_parser(
+        "evaluate",
+        help="score scenes offline, or run full cycles on simulated scenarios (the paper's tables)",
+    )
+    evaluate.add_argument("sources", type=Path, nargs="*", metavar="DIR_OR_FILES")
     _detector_options(evaluate)
+    evaluate.add_argument(
+        "--scenarios",
+        help="full cycles on the simulated cell: 'all' or a comma-separated list of scenarios",
+    )
+    evaluate.add_argument("--seeds", type=int, default=3, help="seeds per scenario (0..N-1)")
+    evaluate.add_argument("--planner", default="radial-push", help="planner name")
+    evaluate.add_argument(
+        "--ablation", action="store_true", help="also the detector without its first stage (8.4)"
+    )
+    evaluate.add_argument("--out", type=Path, default=Path("runs"), help="run store folder")
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
-    evaluate.set_defaults(handler=_cmd_evaluate)
+    # rx offline (the benchmark scenes' baseline), kmeans-ae on the cell (the paper's).
+    evaluate.set_defaults(handler=_cmd_evaluate, detector=None)
 
     plan = commands.add_parser("plan", help="plan pushes for a scored scene")
     plan.add_argument(
@@ -136,11 +150,9 @@ def _build_parser() -> argparse.ArgumentParser:
     register.add_argument("--json", action="store_true", help="print one JSON object")
     register.set_defaults(handler=_cmd_register)
 
-    demo = commands.add_parser("demo", help="run the main job once and summarise it")
-    demo.add_argument("--seed", type=int, default=0, help="random seed of the generated scene")
-    demo.add_argument("--out", type=Path, default=Path("runs"), help="run store folder")
-    demo.add_argument("--json", action="store_true", help="print one JSON object")
-    demo.set_defaults(handler=_cmd_demo)
+    from .cli_cycle import add_commands
+
+    add_commands(commands)
     return parser
 
 
@@ -245,6 +257,13 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.scenarios is not None:
+        from .cli_cycle import evaluate_scenarios_command
+
+        return evaluate_scenarios_command(args)
+    if not args.sources:
+        raise UserError("give scene folders or files, or --scenarios for simulated cycles")
+    args.detector = args.detector or "rx"
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
@@ -407,42 +426,6 @@ def _cmd_register(args: argparse.Namespace) -> int:
     for warning in record["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)
     print(f"scene folder: {result.out_dir}")
-    return EXIT_OK
-
-
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from clutterscope.detectors import save_scene
-    from clutterscope.detectors.testing import make_planted_scene
-    from clutterscope.plugins import load_registry
-
-    from ._offline import detect
-
-    run = args.out / time.strftime(f"demo-%Y%m%d-%H%M%S-seed{args.seed}")
-    scene, truth = make_planted_scene(
-        height=240, width=320, bands=96, n_anomalies=12, anomaly_size=6, seed=args.seed
-    )
-    with _status("generating a scene with planted anomalies", enabled=not args.json):
-        scene_dir = save_scene(scene, run / "scene", truth=truth)
-    registry = load_registry()
-    with _status("detecting with rx", enabled=not args.json):
-        result = detect(registry, scene_dir, detector="rx", out_dir=run / "rx")
-    summary: dict[str, Any] = {
-        "run": str(run),
-        "scene": str(scene_dir),
-        "detector": result.detector,
-        "shape": list(result.shape),
-        "seconds": round(result.seconds, 4),
-        "auc_roc": result.auc_roc,
-        "auc_pr": result.auc_pr,
-        "heatmap": str(result.heatmap_path),
-    }
-    if args.json:
-        _print_json(summary)
-    else:
-        print(f"demo: offline detection on a generated {' x '.join(map(str, result.shape))} scene")
-        aucs = f"AUC ROC {result.auc_roc:.4f}, AUC PR {result.auc_pr:.4f}"
-        print(f"  rx: {aucs}, {result.seconds:.3f} s")
-        print(f"  heatmap: {result.heatmap_path}\n  run folder: {run}")
     return EXIT_OK
 
 

@@ -1,0 +1,432 @@
+"""The daemon: the bus, the embedded driver nodes, the proxies, the cycle runner, its verbs.
+
+`Daemon(config).serve(stop)` runs until `stop` is set (the CLI sets it on SIGTERM/SIGINT):
+
+1. open the bus; mark runs the previous daemon left "running" as interrupted;
+2. start the embedded driver nodes: every embedded `mock` driver on one `SimulatedCell`
+   (and its ground truth as the ``sim`` component), any other embedded backend through the
+   plugin registry; remote nodes are found by their liveliness tokens;
+3. enter one proxy per device kind and the cycle runner over them;
+4. serve ``orchestrator/rpc/<verb>`` (start, pause, resume, stop, abort, estop, reset,
+   status, drivers, runs, run, job), the retained ``orchestrator/state``, an unprotected
+   ``orchestrator/health`` (so a client tells "not running" from "not permitted"), events on
+   ``orchestrator/events`` and a liveliness token.
+
+On the way out a running cycle is aborted (the backstop stops the devices and closes its run
+as failed), then the nodes, the cell and the bus close in reverse order.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import platform
+import time
+from contextlib import AsyncExitStack
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field
+
+from clutterscope.drivers import DriverError, Lifecycle
+from clutterscope.plugins import PluginError, PluginRegistry, load_registry
+
+from ._bus import Bus, Request, RpcError, dumps
+from ._config import DRIVER_KINDS, DaemonConfig, zenoh_config
+from ._cycle import CycleRunner, CycleSpec, Interlock
+from ._errors import BusError, TransitionError
+from ._nodes import PROTOCOL_VERSION, DriverNode, Params, parse_params
+from ._proxies import PROXIES, DriverProxy
+from ._runstore import RunStore, RunStoreError, list_runs
+from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
+from ._stages import CellDrivers, CycleContext, CycleSettings
+from ._truth import SimulatedTruth
+
+__all__ = ["ORCHESTRATOR", "Daemon", "software_versions"]
+
+logger = logging.getLogger(__name__)
+
+ORCHESTRATOR = "orchestrator"
+"""The daemon's component name on the bus."""
+
+_STATE_HEARTBEAT = 1.0
+
+
+class _Start(Params):
+    scenario: str | None = Field(None, min_length=1, max_length=64)
+    seed: int | None = Field(None, ge=0, le=2**31 - 1)
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+
+class _Reason(Params):
+    reason: str = Field("requested over the bus", max_length=500)
+
+
+class _Runs(Params):
+    limit: int = Field(20, ge=1, le=1000)
+
+
+class _Run(Params):
+    run_id: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._-]+$")
+
+
+def software_versions() -> dict[str, str]:
+    """Versions recorded in every run.json."""
+    versions = {"python": platform.python_version()}
+    for dist in ("clutterscope", "eclipse-zenoh", "numpy", "torch", "pybullet", "spectral"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = "not installed"
+    return versions
+
+
+class Daemon:
+    """The clutterscope daemon for one cell.
+
+    Args:
+        config: The validated configuration.
+        registry: The plugin registry (loaded from entry points by default).
+    """
+
+    def __init__(self, config: DaemonConfig, *, registry: PluginRegistry | None = None) -> None:
+        self.config = config
+        self.registry = registry if registry is not None else load_registry()
+        self.bus: Bus | None = None
+        self.runner: CycleRunner | None = None
+        self.cell: Any = None  # the embedded SimulatedCell, if any
+        self.ready = asyncio.Event()
+        """Set once the daemon serves (its nodes are up and its verbs answer)."""
+        self._proxies: dict[str, DriverProxy] = {}
+        self._started = time.time()
+        self._lost: set[str] = set()
+        self._events: Any = None
+        self._state_pub: Any = None
+        self._interrupted: list[str] = []
+
+    @property
+    def run_root(self) -> Path:
+        """The run store's folder."""
+        return self.config.run_store.path
+
+    async def serve(self, stop: asyncio.Event) -> None:
+        """Run until `stop` is set."""
+        async with AsyncExitStack() as stack:
+            bus = await stack.enter_async_context(
+                Bus(zenoh_config(self.config.zenoh), self.config.cell)
+            )
+            self.bus = bus
+            self._events = bus.publisher(bus.key(ORCHESTRATOR, "events"), reliable=True)
+            self._state_pub = bus.publisher(bus.key(ORCHESTRATOR, "state"))
+            self._interrupted = self._mark_interrupted_runs()
+            await self._start_embedded(stack, bus)
+            await self._enter_proxies(stack, bus)
+            drivers = CellDrivers(**{k: self._proxies[k] for k in DRIVER_KINDS})  # type: ignore[arg-type]
+            timeouts = self.config.timeouts
+            self.runner = CycleRunner(
+                drivers,
+                self._make_context,
+                run_root=self.run_root,
+                lamp_policy=self.config.lamp_policy,
+                stop_timeout=timeouts.stop,
+                publish=self._publish,
+                liveliness=lambda: sorted(k for k, p in self._proxies.items() if not p.alive),
+            )
+            stack.push_async_callback(self._shutdown_cycle)
+            self._serve_verbs(bus)
+            bus.declare_token(bus.key(ORCHESTRATOR, "alive", ORCHESTRATOR, PROTOCOL_VERSION))
+            heartbeat = asyncio.create_task(self._heartbeat(), name="orchestrator-state")
+            watcher = asyncio.create_task(self._watch_nodes(), name="orchestrator-nodes")
+            self.ready.set()
+            logger.info("daemon serving cell %r", self.config.cell)
+            try:
+                await stop.wait()
+            finally:
+                heartbeat.cancel()
+                watcher.cancel()
+                await asyncio.gather(heartbeat, watcher, return_exceptions=True)
+                logger.info("daemon stopping")
+
+    # -- start-up ------------------------------------------------------------------------
+
+    def _mark_interrupted_runs(self) -> list[str]:
+        """Runs a previous daemon left "running" are closed as interrupted."""
+        marked: list[str] = []
+        if not self.run_root.is_dir():
+            return marked
+        for summary in list_runs(self.run_root):
+            if summary.status != "running":
+                continue
+            try:
+                run = RunStore.open(summary.path)
+                run.finish("interrupted", "the daemon stopped while the cycle ran")
+                marked.append(run.run_id)
+                logger.warning("run %s was interrupted by a daemon restart", run.run_id)
+            except RunStoreError as exc:
+                logger.error("cannot mark %s interrupted: %s", summary.path, exc)
+        return marked
+
+    async def _start_embedded(self, stack: AsyncExitStack, bus: Bus) -> None:
+        drivers = self.config.drivers
+        embedded = [k for k in DRIVER_KINDS if drivers.entry(k).node == "embedded"]
+        mocks = [k for k in embedded if drivers.entry(k).backend == "mock"]
+        if mocks:
+            cell = simulated_cell(self.config.simulation)
+            await stack.enter_async_context(cell)
+            self.cell = cell
+            for kind in mocks:
+                device = getattr(cell, kind)
+                node = DriverNode(bus, kind, device, backend="mock", enter=False)
+                await stack.enter_async_context(node)
+            serve_truth(bus, SimulatedTruth(cell), load_scenario=self._load_scenario)
+        for kind in embedded:
+            entry = drivers.entry(kind)
+            if entry.backend == "mock":
+                continue
+            try:
+                cls = self.registry.driver(kind, entry.backend)
+            except PluginError as exc:
+                raise RuntimeError(f"drivers.{kind}: {exc}") from exc
+            plugin_device: Lifecycle = cls(**entry.params)
+            await stack.enter_async_context(
+                DriverNode(bus, kind, plugin_device, backend=entry.backend)
+            )
+
+    async def _load_scenario(self, scenario: str, seed: int) -> None:
+        if self.runner is not None and self.runner.busy:
+            raise RpcError("busy", "a cycle is running; a new pile waits for it to end")
+        await asyncio.to_thread(self.cell.load_scenario, scenario, seed)
+
+    async def _enter_proxies(self, stack: AsyncExitStack, bus: Bus) -> None:
+        timeouts = self.config.timeouts
+        for kind in DRIVER_KINDS:
+            remote = self.config.drivers.entry(kind).node == "remote"
+            proxy = PROXIES[kind](  # type: ignore[index]
+                bus,
+                request_timeout=timeouts.request,
+                connect_timeout=30.0 if remote else 5.0,
+            )
+            await stack.enter_async_context(proxy)
+            self._proxies[kind] = proxy
+
+    async def _make_context(self, run: RunStore, spec: CycleSpec) -> CycleContext:
+        from clutterscope.drivers.mock import CellGeometry
+
+        assert self.bus is not None and self.runner is not None
+        truth = None
+        if await self.bus.alive(self.bus.key(SIM_COMPONENT, "alive", "**")):
+            truth = BusTruth(self.bus)
+        run.set_drivers(
+            {
+                kind: {
+                    **self.config.drivers.entry(kind).model_dump(mode="json"),
+                    "alive": proxy.alive,
+                }
+                for kind, proxy in self._proxies.items()
+            }
+        )
+        return CycleContext(
+            drivers=self.runner.drivers,
+            geometry=CellGeometry(),
+            registry=self.registry,
+            settings=spec.settings,
+            run=run,
+            truth=truth,
+            seed=spec.seed,
+        )
+
+    # -- verbs ---------------------------------------------------------------------------
+
+    def _serve_verbs(self, bus: Bus) -> None:
+        bus.serve(
+            ORCHESTRATOR,
+            {
+                "start": self._start,
+                "pause": self._simple(lambda r: r.pause()),
+                "resume": self._simple(lambda r: r.resume()),
+                "stop": self._simple(lambda r: r.stop()),
+                "abort": self._abort,
+                "estop": self._estop,
+                "reset": self._simple(lambda r: r.reset()),
+                "status": self._status,
+                "drivers": self._drivers,
+                "runs": self._runs,
+                "run": self._run,
+                "job": self._run,
+            },
+        )
+        bus.serve_value(bus.key(ORCHESTRATOR, "state"), self._state_snapshot)
+        bus.serve_value(
+            bus.key(ORCHESTRATOR, "health"),
+            lambda: {"ok": True, "cell": self.config.cell, "protocol": PROTOCOL_VERSION},
+        )
+
+    def _simple(self, verb: Any) -> Any:
+        async def handler(request: Request) -> dict[str, Any]:
+            parse_params(Params, request)
+            assert self.runner is not None
+            try:
+                verb(self.runner)
+            except TransitionError as exc:
+                raise RpcError("not_allowed", str(exc), state=self.runner.state.value) from None
+            return self._state_snapshot()
+
+        return handler
+
+    async def _start(self, request: Request) -> dict[str, Any]:
+        params = parse_params(_Start, request)
+        assert self.runner is not None
+        if self.runner.busy or self.runner.state.value != "IDLE":
+            raise RpcError(
+                "not_allowed",
+                f"a cycle can start only from IDLE, not {self.runner.state.value}",
+                state=self.runner.state.value,
+            )
+        try:
+            settings = CycleSettings.model_validate(
+                {**self.config.cycle.model_dump(), **params.settings}
+            )
+        except ValueError as exc:
+            raise RpcError("bad_request", f"settings: {exc}") from None
+        for name, lookup in (
+            (settings.detector, self.registry.detector),
+            (settings.planner, self.registry.planner),
+        ):
+            try:
+                lookup(name)
+            except PluginError as exc:
+                raise RpcError("unknown_plugin", str(exc)) from None
+        sim = self.config.simulation
+        scenario = None
+        if self.cell is not None:
+            if params.scenario is not None or params.seed is not None:
+                name = params.scenario or self.cell.world.scenario
+                seed = params.seed if params.seed is not None else sim.seed
+                try:
+                    await asyncio.to_thread(self.cell.load_scenario, name, seed)
+                except KeyError as exc:
+                    raise RpcError("unknown_scenario", str(exc.args[0])) from None
+            scenario = (self.cell.world.scenario, int(self.cell.world.seed))
+        elif params.scenario is not None:
+            raise RpcError("not_simulated", "--scenario needs the simulated cell (mock drivers)")
+        label = f"{scenario[0]}-s{scenario[1]}" if scenario else self.config.cell
+        spec = CycleSpec(
+            settings=settings,
+            label=label,
+            config=self.config.model_dump(mode="json"),
+            versions=software_versions(),
+            scenario=scenario,
+            seed=scenario[1] if scenario else 0,
+        )
+        try:
+            run = await self.runner.start(spec)
+        except (TransitionError, Interlock) as exc:
+            raise RpcError(
+                "interlock" if isinstance(exc, Interlock) else "not_allowed", str(exc)
+            ) from None
+        return {
+            "run_id": run.run_id,
+            "path": str(run.path),
+            "job": run.run_id,
+            **self._state_snapshot(),
+        }
+
+    async def _abort(self, request: Request) -> dict[str, Any]:
+        params = parse_params(_Reason, request)
+        assert self.runner is not None
+        try:
+            await self.runner.abort(f"aborted: {params.reason}")
+        except TransitionError as exc:
+            raise RpcError("not_allowed", str(exc)) from None
+        return self._state_snapshot()
+
+    async def _estop(self, request: Request) -> dict[str, Any]:
+        params = parse_params(_Reason, request)
+        assert self.runner is not None
+        await self.runner.estop(f"emergency stop: {params.reason}")
+        return self._state_snapshot()
+
+    async def _status(self, request: Request) -> dict[str, Any]:
+        parse_params(Params, request)
+        return self._state_snapshot()
+
+    async def _drivers(self, request: Request) -> dict[str, Any]:
+        parse_params(Params, request)
+        assert self.bus is not None
+        nodes = await self.bus.alive(self.bus.key("*", "alive", "**"))
+        out: dict[str, Any] = {"tokens": nodes, "drivers": {}}
+        for kind, proxy in self._proxies.items():
+            entry = self.config.drivers.entry(kind)
+            out["drivers"][kind] = {
+                "alive": proxy.alive,
+                "backend": entry.backend,
+                "node": entry.node,
+                "state": proxy.state if isinstance(proxy.state, dict) else dict(proxy._state),
+            }
+        return out
+
+    async def _runs(self, request: Request) -> dict[str, Any]:
+        params = parse_params(_Runs, request)
+        runs = list_runs(self.run_root)[: params.limit] if self.run_root.is_dir() else []
+        return {"root": str(self.run_root), "runs": [r.to_dict() for r in runs]}
+
+    async def _run(self, request: Request) -> dict[str, Any]:
+        params = parse_params(_Run, request)
+        path = self.run_root / params.run_id
+        try:
+            run = RunStore.open(path)
+        except RunStoreError as exc:
+            raise RpcError("unknown_run", str(exc)) from None
+        return {"path": str(run.path), "record": run.record}
+
+    # -- state and events ----------------------------------------------------------------
+
+    def _state_snapshot(self) -> dict[str, Any]:
+        runner = self.runner
+        base: dict[str, Any] = {
+            "cell": self.config.cell,
+            "time": time.time(),
+            "uptime_s": round(time.time() - self._started, 3),
+            "interrupted_runs": self._interrupted,
+            "drivers_lost": sorted(self._lost),
+        }
+        if runner is None:
+            return {**base, "state": "STARTING"}
+        return {**base, **runner.status()}
+
+    def _publish(self, name: str, payload: dict[str, Any]) -> None:
+        event = {"event": name, "time": time.time(), **payload}
+        try:
+            if self._events is not None:
+                self._events.put(dumps(event))
+            if name == "orchestrator.transition" and self._state_pub is not None:
+                self._state_pub.put(dumps(self._state_snapshot()))
+        except Exception:  # observers never affect the cycle
+            logger.exception("publishing %s failed", name)
+        self.registry.notify(event)
+
+    async def _heartbeat(self) -> None:
+        while True:
+            await asyncio.sleep(_STATE_HEARTBEAT)
+            self._state_pub.put(dumps(self._state_snapshot()))
+
+    async def _watch_nodes(self) -> None:
+        """Fault a running cycle at once when a driver node's liveliness goes."""
+        while True:
+            await asyncio.sleep(0.05)
+            lost = {k for k, p in self._proxies.items() if not p.alive}
+            new = lost - self._lost
+            if lost != self._lost:
+                self._lost = lost
+                self._publish("orchestrator.drivers", {"lost": sorted(lost)})
+            if new and self.runner is not None and self.runner.busy:
+                await self.runner.interrupt(f"driver node(s) lost: {', '.join(sorted(new))}")
+
+    async def _shutdown_cycle(self) -> None:
+        runner = self.runner
+        if runner is not None and runner.busy:
+            try:
+                await runner.abort("the daemon is shutting down")
+            except (TransitionError, DriverError, BusError) as exc:
+                logger.error("aborting the cycle on shutdown: %s", exc)

@@ -1,0 +1,162 @@
+"""``clutterscope driver serve KIND``: one device's node in its own process.
+
+A real backend comes from the plugin registry (``clutterscope_drivers()``) and is built with
+its config ``params``. The ``mock`` backend serves one device of a simulated cell of its own
+(same scenario and seed as the others, so every process starts from the same pile): the
+pushbroom and ToF nodes follow the rail, arm and lamp that the other nodes publish
+(`BusFollower`), so they stream while the real rail moves and render from the real pose; the
+arm's node also serves the ground truth (component ``sim``), because the pushes move its
+copy of the pile.
+
+Limits of the split simulated cell, by construction: pushes move only the arm node's pile,
+so a rescan by a separate pushbroom node does not see them (the exposure measure comes from
+the arm node's truth and is right); and the nodes share wall-clock time, not a virtual
+clock, so `simulation.time_scale` must be above 0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from contextlib import AsyncExitStack
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from clutterscope.drivers import LampState, Lifecycle
+from clutterscope.plugins import PluginError, load_registry
+
+from ._bus import Bus
+from ._config import DaemonConfig, zenoh_config
+from ._errors import UserError
+from ._nodes import DriverNode
+from ._simnode import serve_truth, simulated_cell
+from ._truth import SimulatedTruth
+
+__all__ = ["BusFollower", "serve_driver"]
+
+logger = logging.getLogger(__name__)
+
+
+def _state(sample: zenoh.Sample) -> Any:
+    return json.loads(sample.payload.to_bytes())
+
+
+class BusFollower:
+    """The rail, arm and lamp as their nodes publish them (`CellFollower` over the bus).
+
+    Args:
+        bus: The open bus.
+    """
+
+    def __init__(self, bus: Bus) -> None:
+        self._rail: dict[str, Any] = {}
+        self._arm: dict[str, Any] = {}
+        self._lamp: dict[str, Any] = {}
+        self._tasks: list[asyncio.Task[None]] = []
+        for name, target in (("rail", self._rail), ("arm", self._arm), ("lamp", self._lamp)):
+            sub = bus.subscribe(bus.key(name, "state"), _state, maxsize=2)
+            self._tasks.append(asyncio.create_task(self._follow(sub, target)))
+
+    @staticmethod
+    async def _follow(sub: Any, target: dict[str, Any]) -> None:
+        async for state in sub:
+            if isinstance(state, dict):
+                target.clear()
+                target.update(state)
+
+    def close(self) -> None:
+        """Stop following."""
+        for task in self._tasks:
+            task.cancel()
+
+    @property
+    def rail(self) -> BusFollower:
+        """The followed rail's readback (this object: `position`, `moving`)."""
+        return self
+
+    @property
+    def position(self) -> float:
+        """The rail's position now, m: the last publication carried forward at its velocity.
+
+        Publications come every 20 ms; a line camera needs the carriage at each exposure, so
+        the position is extrapolated (never past the move's target) rather than held.
+        """
+        rail = self._rail
+        position = float(rail.get("position", float("nan")))
+        if not rail.get("moving"):
+            return position
+        ahead = float(rail.get("velocity", 0.0)) * max(0.0, time.time() - float(rail["time"]))
+        target = rail.get("target")
+        if target is not None:
+            room = float(target) - position
+            ahead = max(min(ahead, room), 0.0) if room >= 0 else min(max(ahead, room), 0.0)
+        return position + ahead
+
+    @property
+    def moving(self) -> bool:
+        """Whether the rail was moving at its last publication."""
+        return bool(self._rail.get("moving", False))
+
+    def base_T_tool(self) -> npt.NDArray[np.float64]:  # noqa: N802 -- frames naming
+        """The arm's last published flange pose."""
+        pose = self._arm.get("base_T_tool")
+        return np.asarray(pose if pose is not None else np.eye(4), dtype=np.float64)
+
+    def lamp_state(self) -> LampState:
+        """The lamp's last published state."""
+        s = self._lamp
+        return LampState(
+            on=bool(s.get("on", False)),
+            warm_fraction=float(s.get("warm_fraction", 0.0)),
+            warm=bool(s.get("warm", False)),
+        )
+
+
+async def serve_driver(
+    config: DaemonConfig, kind: str, backend: str | None, stop: asyncio.Event
+) -> None:
+    """Serve the `kind` device of `config` until `stop` is set.
+
+    Raises:
+        UserError: The kind is not a remote driver in `config`, the backend is unknown, or a
+            mock node is asked to run on virtual time.
+    """
+    node_config = config.driver_node(kind)
+    entry = node_config.driver
+    backend = backend or entry.backend
+    async with AsyncExitStack() as stack:
+        bus = await stack.enter_async_context(
+            Bus(zenoh_config(node_config.zenoh), node_config.cell)
+        )
+        if backend == "mock":
+            sim = node_config.simulation
+            if sim.time_scale <= 0:
+                raise UserError(
+                    "a mock driver in its own process runs on wall-clock time shared with the "
+                    "other nodes: set simulation.time_scale above 0 (e.g. 1 or 5)"
+                )
+            follower = BusFollower(bus) if kind in ("pushbroom", "tof") else None
+            if follower is not None:
+                stack.callback(follower.close)
+            cell = simulated_cell(sim, follow=follower)
+            await stack.enter_async_context(cell)
+            device: Lifecycle = getattr(cell, kind)
+            await stack.enter_async_context(
+                DriverNode(bus, kind, device, backend="mock", enter=False)
+            )
+            if kind == "arm":
+                serve_truth(bus, SimulatedTruth(cell))
+        else:
+            try:
+                cls = load_registry().driver(kind, backend)
+            except PluginError as exc:
+                raise UserError(f"drivers.{kind}: {exc}") from None
+            device = cls(**entry.params)
+            await stack.enter_async_context(DriverNode(bus, kind, device, backend=backend))
+        logger.info("serving %s (%s) for cell %r", kind, backend, node_config.cell)
+        await stop.wait()

@@ -1,0 +1,237 @@
+"""``clutterscope evaluate --scenarios``: the paper's two tables from full simulated cycles.
+
+Each scenario x seed is one full cycle through a daemon on the embedded simulated cell, as a
+user runs it (a fresh pile of that scenario and seed, three pushes, rescan), so the figures
+are those of the whole loop: registration, detection, planning and the pushes' physics.
+Table 1 is the exposed-anomaly change (visible anomaly pixels in the ToF home view from the
+simulation's ground truth, before and after the pushes); Table 2 is the detector's AUC of ROC
+and PR on the registered scene against the ground-truth mask. `--ablation` also scores each
+cycle's registered scene with the detector trained on the whole cube (paper.md section 8.4),
+offline on the same data, so the comparison is like for like.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import statistics
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ._errors import UserError
+
+__all__ = [
+    "PAPER_TABLE_1",
+    "PAPER_TABLE_2",
+    "CycleOutcome",
+    "ScenarioSummary",
+    "evaluate_scenarios",
+    "summarise",
+]
+
+PAPER_TABLE_1: dict[str, tuple[int, int, float]] = {
+    "lemons-bags": (576_308, 1_222_574, 112.14),
+    "leaves": (881_866, 2_009_668, 127.89),
+    "lemons-fakes": (383_116, 813_200, 112.26),
+    "blocks": (231_724, 372_970, 60.95),
+}
+"""paper.md Table 1: pre-motion pixels, post-motion pixels, change %."""
+
+PAPER_TABLE_2: dict[str, tuple[float, float]] = {
+    "lemons-bags": (0.97, 0.483),
+    "leaves": (0.97, 0.842),
+    "lemons-fakes": (0.98, 0.718),
+    "blocks": (0.94, 0.413),
+}
+"""paper.md Table 2: AUC ROC, AUC PR."""
+
+
+@dataclass(frozen=True)
+class CycleOutcome:
+    """One evaluated cycle."""
+
+    scenario: str
+    seed: int
+    status: str
+    cause: str | None
+    auc_roc: float | None
+    auc_pr: float | None
+    exposed_before_px: int | None
+    exposed_after_px: int | None
+    exposure_change_pct: float | None
+    pushes_executed: int | None
+    seconds: float
+    run_path: str
+    ablation_auc_roc: float | None = None
+    ablation_auc_pr: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return dict(self.__dict__)
+
+
+def _stats(values: Sequence[float | None]) -> tuple[float | None, float | None]:
+    present = [float(v) for v in values if v is not None]
+    if not present:
+        return None, None
+    spread = statistics.stdev(present) if len(present) > 1 else 0.0
+    return statistics.fmean(present), spread
+
+
+@dataclass(frozen=True)
+class ScenarioSummary:
+    """Mean and spread (sample standard deviation) over one scenario's seeds."""
+
+    scenario: str
+    cycles: list[CycleOutcome] = field(default_factory=list)
+
+    def stat(self, name: str) -> tuple[float | None, float | None]:
+        """(mean, spread) of a `CycleOutcome` field over the seeds."""
+        return _stats([getattr(c, name) for c in self.cycles])
+
+    def to_dict(self) -> dict[str, Any]:
+        """The `--json` object of one scenario (the issue's keys, plus spread and per seed)."""
+        out: dict[str, Any] = {"scenario": self.scenario, "seeds": [c.seed for c in self.cycles]}
+        for name in (
+            "auc_roc",
+            "auc_pr",
+            "exposed_before_px",
+            "exposed_after_px",
+            "exposure_change_pct",
+            "ablation_auc_roc",
+            "ablation_auc_pr",
+        ):
+            mean, spread = self.stat(name)
+            out[name] = mean
+            out[f"{name}_spread"] = spread
+        paper_roc, paper_pr = PAPER_TABLE_2.get(self.scenario, (None, None))
+        paper_before, paper_after, paper_change = PAPER_TABLE_1.get(
+            self.scenario, (None, None, None)
+        )
+        out["paper"] = {
+            "auc_roc": paper_roc,
+            "auc_pr": paper_pr,
+            "exposed_before_px": paper_before,
+            "exposed_after_px": paper_after,
+            "exposure_change_pct": paper_change,
+        }
+        out["cycles"] = [c.to_dict() for c in self.cycles]
+        return out
+
+
+def summarise(outcomes: Sequence[CycleOutcome]) -> list[ScenarioSummary]:
+    """Group outcomes by scenario, in first-seen order."""
+    groups: dict[str, list[CycleOutcome]] = {}
+    for outcome in outcomes:
+        groups.setdefault(outcome.scenario, []).append(outcome)
+    return [ScenarioSummary(name, cycles) for name, cycles in groups.items()]
+
+
+def _ablation(record: dict[str, Any], run_path: Path, detector: str) -> tuple[float | None, ...]:
+    """The detector trained on the whole cube (paper 8.4), scored on this run's scene."""
+    from clutterscope.plugins import load_registry
+
+    from ._offline import detect
+
+    scene = run_path / "scene"
+    if not (scene / "scene.json").exists():
+        return None, None
+    params = dict(record.get("config", {}).get("cycle", {}).get("detector_params", {}))
+    params["training"] = "all"
+    result = detect(load_registry(), scene, detector=detector, params=params, out_dir=None)
+    return result.auc_roc, result.auc_pr
+
+
+async def evaluate_scenarios(
+    scenarios: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    runs: Path,
+    settings: dict[str, Any],
+    ablation: bool = False,
+    on_event: Callable[[str, int, dict[str, Any]], None] = lambda s, seed, event: None,
+) -> list[CycleOutcome]:
+    """One full cycle per scenario x seed through an embedded daemon.
+
+    Args:
+        scenarios: Scenario names.
+        seeds: Pile seeds.
+        runs: The run store folder.
+        settings: Cycle settings for every cycle (detector, planner, pushes, ...).
+        ablation: Also score each registered scene with ``training="all"``.
+        on_event: Called with (scenario, seed, event) for every daemon event of the cycle.
+
+    Returns:
+        One outcome per cycle, in order.
+    """
+    import socket
+    import time
+
+    from ._client import DaemonClient
+    from ._config import ZenohSettings, default_config, zenoh_config
+    from ._daemon import Daemon
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    config = default_config().with_overrides([f"run_store.path={runs}"])
+    config = config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
+    daemon = Daemon(config)
+    if ablation and settings.get("detector", "kmeans-ae") != "kmeans-ae":
+        raise UserError("--ablation compares kmeans-ae with and without its first stage")
+    stop = asyncio.Event()
+    serving = asyncio.create_task(daemon.serve(stop))
+    outcomes: list[CycleOutcome] = []
+    try:
+        ready = asyncio.create_task(daemon.ready.wait())
+        await asyncio.wait({ready, serving}, return_when=asyncio.FIRST_COMPLETED)
+        if serving.done():
+            serving.result()
+        client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+        async with DaemonClient(zenoh_config(client_settings), config.cell, timeout=60.0) as client:
+            for scenario in scenarios:
+                for seed in seeds:
+                    events = client.events()
+                    await asyncio.sleep(0.1)
+                    started = time.perf_counter()
+                    reply = await client.call(
+                        "start", {"scenario": scenario, "seed": seed, "settings": settings}
+                    )
+
+                    def forward(event: dict[str, Any], s: str = scenario, k: int = seed) -> None:
+                        on_event(s, k, event)
+
+                    await client.follow_cycle(reply["run_id"], events, forward)
+                    events.close()
+                    seconds = time.perf_counter() - started
+                    record = (await client.call("run", {"run_id": reply["run_id"]}))["record"]
+                    results = record.get("results", {})
+                    roc = pr = None
+                    if ablation:
+                        on_event(scenario, seed, {"event": "evaluate.ablation.started"})
+                        roc, pr = await asyncio.to_thread(
+                            _ablation, record, Path(reply["path"]), "kmeans-ae"
+                        )
+                    outcomes.append(
+                        CycleOutcome(
+                            scenario=scenario,
+                            seed=seed,
+                            status=str(record.get("status")),
+                            cause=record.get("cause"),
+                            auc_roc=results.get("auc_roc"),
+                            auc_pr=results.get("auc_pr"),
+                            exposed_before_px=results.get("exposed_before_px"),
+                            exposed_after_px=results.get("exposed_after_px"),
+                            exposure_change_pct=results.get("exposure_change_pct"),
+                            pushes_executed=results.get("pushes_executed"),
+                            seconds=seconds,
+                            run_path=str(reply["path"]),
+                            ablation_auc_roc=roc,
+                            ablation_auc_pr=pr,
+                        )
+                    )
+    finally:
+        stop.set()
+        await serving
+    return outcomes

@@ -1,0 +1,694 @@
+"""The daemon side of the CLI: daemon, driver nodes, router, config, the cycle client, demo.
+
+`add_commands(subparsers)` adds: ``daemon``, ``driver serve``, ``router``,
+``config validate``, ``cycle start|status|watch|pause|resume|stop|abort|estop|reset``,
+``drivers``, ``runs list|show`` and ``demo``. Client commands talk to the daemon over Zenoh
+only (``--connect ENDPOINT`` for a daemon on another host), so they work from any machine
+of the cell's network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import signal
+import sys
+import time
+import webbrowser
+from collections.abc import Awaitable, Callable, Coroutine
+from contextlib import AsyncExitStack
+from pathlib import Path
+from typing import Any, TypeVar
+
+from ._errors import UserError
+
+__all__ = ["add_commands"]
+
+logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+_DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def add_commands(commands: Any) -> None:
+    """Add the daemon and client commands to the `clutterscope` parser."""
+    daemon = commands.add_parser("daemon", help="run the workcell daemon until SIGTERM")
+    daemon.add_argument("--config", type=Path, help="daemon YAML (default: the simulated cell)")
+    _set_option(daemon)
+    daemon.set_defaults(handler=_cmd_daemon)
+
+    driver = commands.add_parser("driver", help="driver nodes")
+    driver_commands = driver.add_subparsers(title="driver commands", metavar="COMMAND")
+    serve = driver_commands.add_parser("serve", help="serve one device on the bus")
+    serve.add_argument("kind", choices=["lamp", "rail", "pushbroom", "tof", "arm"])
+    serve.add_argument("--backend", help="backend name (default: the config's)")
+    serve.add_argument("--config", type=Path, required=True, help="the cell's daemon YAML")
+    serve.set_defaults(handler=_cmd_driver_serve)
+
+    router = commands.add_parser("router", help="run the cell's Zenoh router")
+    router.add_argument("--config", type=Path, required=True, help="router JSON5 file")
+    router.set_defaults(handler=_cmd_router)
+
+    config = commands.add_parser("config", help="configuration files")
+    config_commands = config.add_subparsers(title="config commands", metavar="COMMAND")
+    validate = config_commands.add_parser("validate", help="check a daemon YAML file")
+    validate.add_argument("file", type=Path)
+    _set_option(validate)
+    validate.add_argument("--json", action="store_true", help="print the validated config")
+    validate.set_defaults(handler=_cmd_config_validate)
+
+    cycle = commands.add_parser("cycle", help="start, watch and steer cycles")
+    cycle_commands = cycle.add_subparsers(title="cycle commands", metavar="COMMAND")
+    start = cycle_commands.add_parser("start", help="start a cycle")
+    start.add_argument("--scenario", help="simulated cell: put a fresh pile of this scenario")
+    start.add_argument("--seed", type=int, help="simulated cell: seed of the fresh pile")
+    start.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="cycle setting for this cycle, e.g. detector=rx or pushes=1",
+    )
+    start.add_argument("--wait", action="store_true", help="follow the cycle to its end")
+    start.add_argument("--json", action="store_true", help="print one JSON object")
+    _client_options(start)
+    start.set_defaults(handler=_cmd_cycle_start)
+    for verb, text in [
+        ("status", "the daemon's state"),
+        ("pause", "pause at the next safe point"),
+        ("resume", "resume a paused cycle"),
+        ("stop", "end the cycle cleanly at the next safe point"),
+        ("abort", "cancel the cycle now (run failed)"),
+        ("estop", "emergency stop: cancel and stop every device (latched)"),
+        ("reset", "leave FAULTED or ESTOPPED"),
+    ]:
+        sub = cycle_commands.add_parser(verb, help=text)
+        if verb in ("abort", "estop"):
+            sub.add_argument("--reason", default="requested from the CLI")
+        sub.add_argument("--json", action="store_true", help="print one JSON object")
+        _client_options(sub)
+        sub.set_defaults(handler=_cmd_cycle_verb, verb=verb)
+    watch = cycle_commands.add_parser("watch", help="print the daemon's events live")
+    watch.add_argument("--json", action="store_true", help="one JSON object per line")
+    _client_options(watch)
+    watch.set_defaults(handler=_cmd_cycle_watch)
+
+    drivers = commands.add_parser("drivers", help="live driver nodes and their health")
+    drivers.add_argument("--json", action="store_true", help="print one JSON object")
+    _client_options(drivers)
+    drivers.set_defaults(handler=_cmd_drivers)
+
+    runs = commands.add_parser("runs", help="the daemon's run store")
+    runs_commands = runs.add_subparsers(title="runs commands", metavar="COMMAND")
+    listing = runs_commands.add_parser("list", help="recent runs, newest first")
+    listing.add_argument("--limit", type=int, default=20)
+    listing.add_argument("--json", action="store_true", help="print one JSON object")
+    _client_options(listing)
+    listing.set_defaults(handler=_cmd_runs_list)
+    show = runs_commands.add_parser("show", help="one run's record")
+    show.add_argument("run", help="run id")
+    show.add_argument(
+        "--open", action="store_true", help="print the report's path (open it on a desktop)"
+    )
+    show.add_argument("--json", action="store_true", help="print one JSON object")
+    _client_options(show)
+    show.set_defaults(handler=_cmd_runs_show)
+
+    demo = commands.add_parser(
+        "demo", help="one full cycle on the embedded simulated cell, summarised"
+    )
+    demo.add_argument("--scenario", default="lemons-bags", help="simulated scenario")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the pile")
+    demo.add_argument("--out", type=Path, default=Path("runs"), help="run store folder")
+    demo.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="cycle setting"
+    )
+    demo.add_argument("--json", action="store_true", help="print one JSON object")
+    demo.set_defaults(handler=_cmd_demo)
+
+
+def _set_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. cycle.pushes=1 (repeatable)",
+    )
+
+
+def _client_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint of the daemon or the cell's router (default {_DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument("--cell", default=None, help="cell name (default sim-cell)")
+    parser.add_argument("--config", type=Path, help="take cell and endpoints from a daemon YAML")
+    parser.add_argument("--user", help="Zenoh user (usrpwd authentication)")
+    parser.add_argument("--password-env", help="environment variable holding the password")
+    parser.add_argument("--timeout", type=float, default=5.0, help="seconds per request")
+
+
+# --- running async commands ---------------------------------------------------------------
+
+
+def _run(main: Callable[[], Coroutine[Any, Any, T]]) -> T:
+    return asyncio.run(main())
+
+
+def _client(args: argparse.Namespace) -> Any:
+    from ._client import DaemonClient
+    from ._config import ZenohSettings, load_config, zenoh_config
+
+    cell = args.cell
+    endpoints = args.connect
+    if args.config is not None:
+        config = load_config(args.config)
+        cell = cell or config.cell
+        if not endpoints:
+            endpoints = config.zenoh.connect or [
+                e.replace("0.0.0.0", "127.0.0.1") for e in config.zenoh.listen
+            ]
+    settings = ZenohSettings.model_validate(
+        {
+            "mode": "client" if args.config is not None and args.user else "peer",
+            "listen": [],
+            "connect": endpoints or [_DEFAULT_ENDPOINT],
+            "multicast_scouting": False,
+            "user": args.user,
+            "password_env": args.password_env,
+        }
+    )
+    return DaemonClient(zenoh_config(settings), cell or "sim-cell", timeout=args.timeout)
+
+
+def _print_json(document: Any) -> None:
+    print(json.dumps(document, indent=2, default=str))
+
+
+# --- daemon, node, router, config -------------------------------------------------------------
+
+
+def _load_daemon_config(path: Path | None, overrides: list[str]) -> Any:
+    from ._config import default_config, load_config
+
+    config = load_config(path) if path is not None else default_config()
+    return config.with_overrides(overrides)
+
+
+async def _until_signalled(serve: Callable[[asyncio.Event], Awaitable[None]]) -> None:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    await serve(stop)
+
+
+def _cmd_daemon(args: argparse.Namespace) -> int:
+    from ._bus import tune_allocator
+    from ._daemon import Daemon
+
+    tune_allocator()
+    config = _load_daemon_config(args.config, args.set)
+    daemon = Daemon(config)
+    print(
+        f"clutterscope daemon: cell {config.cell!r}, listening on "
+        f"{', '.join(config.zenoh.listen) or '(client)'}, runs in {config.run_store.path}",
+        file=sys.stderr,
+    )
+    _run(lambda: _until_signalled(daemon.serve))
+    return 0
+
+
+def _cmd_driver_serve(args: argparse.Namespace) -> int:
+    from ._bus import tune_allocator
+    from ._config import load_config
+    from ._driver_serve import serve_driver
+
+    tune_allocator()
+    config = load_config(args.config)
+    _run(lambda: _until_signalled(lambda stop: serve_driver(config, args.kind, args.backend, stop)))
+    return 0
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    from ._router import run_router
+
+    _run(lambda: _until_signalled(lambda stop: run_router(args.config, stop=stop)))
+    return 0
+
+
+def _cmd_config_validate(args: argparse.Namespace) -> int:
+    config = _load_daemon_config(args.file, args.set)
+    if args.json:
+        _print_json(config.model_dump(mode="json"))
+    else:
+        remote = [
+            k
+            for k in ("lamp", "rail", "pushbroom", "tof", "arm")
+            if config.drivers.entry(k).node == "remote"
+        ]
+        print(
+            f"{args.file}: valid (cell {config.cell!r}, detector {config.cycle.detector}, "
+            f"planner {config.cycle.planner}, remote drivers: {', '.join(remote) or 'none'})"
+        )
+    return 0
+
+
+# --- the cycle client ----------------------------------------------------------------------
+
+
+def _settings(items: list[str]) -> dict[str, Any]:
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip().removeprefix("cycle.")
+        if not sep or not key:
+            raise UserError(f"--set {item!r}: expected KEY=VALUE, e.g. detector=rx")
+        try:
+            out[key] = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise UserError(f"--set {key}: not a YAML value ({exc})") from None
+    return out
+
+
+class _StageProgress:
+    """A rich progress display of the stages while a cycle runs (stderr)."""
+
+    def __init__(self, enabled: bool) -> None:
+        from ._stages import STAGES
+
+        self.enabled = enabled
+        self.stages = STAGES
+        self._progress: Any = None
+        self._task: Any = None
+        self._done = 0
+
+    def __enter__(self) -> _StageProgress:
+        if self.enabled:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TextColumn("{task.completed}/{task.total} stages"),
+                TimeElapsedColumn(),
+                transient=False,
+            )
+            self._progress.__enter__()
+            self._task = self._progress.add_task("starting", total=len(self.stages))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.__exit__(*exc)
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        name = str(event.get("event", ""))
+        if self._progress is None:
+            return
+        parts = name.split(".")
+        if len(parts) >= 3 and parts[0] == "cycle" and parts[1] in self.stages:
+            if parts[-1] == "started":
+                self._progress.update(self._task, description=parts[1])
+            elif parts[-1] == "completed":
+                self._done += 1
+                self._progress.update(self._task, completed=self._done)
+        elif name == "orchestrator.paused":
+            self._progress.update(self._task, description=f"paused at {event.get('at')}")
+
+
+async def _start_and_follow(
+    client: Any, params: dict[str, Any], *, wait: bool, show: bool
+) -> dict[str, Any]:
+    events = client.events()
+    await asyncio.sleep(0.1)  # let the subscription reach the daemon before the cycle starts
+    reply = await client.call("start", params)
+    if not wait:
+        events.close()
+        return {"started": reply}
+    with _StageProgress(show) as progress:
+        end = await client.follow_cycle(reply["run_id"], events, progress)
+    events.close()
+    record = await client.call("run", {"run_id": reply["run_id"]})
+    return {"started": reply, "end": end, "record": record["record"], "path": record["path"]}
+
+
+def _summary(record: dict[str, Any], path: str) -> dict[str, Any]:
+    results = record.get("results", {})
+    stages = record.get("stages", {})
+    keys = ("auc_roc", "auc_pr", "exposed_before_px", "exposed_after_px", "exposure_change_pct")
+    return {
+        "run_id": record.get("run_id"),
+        "status": record.get("status"),
+        "cause": record.get("cause"),
+        "scenario": (record.get("scenario") or {}).get("name"),
+        "seed": (record.get("scenario") or {}).get("seed"),
+        **{k: results.get(k) for k in keys},
+        "pushes_executed": results.get("pushes_executed"),
+        "stage_seconds": {k: v.get("seconds") for k, v in stages.items()},
+        "path": path,
+        "report": str(Path(path) / "report.html")
+        if (Path(path) / "report.html").exists()
+        else None,
+    }
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+    def fmt(value: Any, spec: str) -> str:
+        return "n/a" if value is None else format(value, spec)
+
+    print(
+        f"run {summary['run_id']}: {summary['status']}"
+        + (f" ({summary['cause']})" if summary["cause"] else "")
+    )
+    if summary.get("scenario"):
+        print(f"  scenario {summary['scenario']}, seed {summary['seed']}")
+    print(
+        f"  detection: AUC ROC {fmt(summary['auc_roc'], '.4f')}, "
+        f"AUC PR {fmt(summary['auc_pr'], '.4f')}"
+    )
+    print(
+        f"  exposed anomaly pixels: {fmt(summary['exposed_before_px'], 'd')} before, "
+        f"{fmt(summary['exposed_after_px'], 'd')} after "
+        f"({fmt(summary['exposure_change_pct'], '+.1f')} %), "
+        f"{fmt(summary['pushes_executed'], 'd')} pushes"
+    )
+    seconds = summary["stage_seconds"]
+    print("  stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items() if v is not None))
+    print(f"  run folder: {summary['path']}")
+    if summary["report"]:
+        print(f"  report: {summary['report']}")
+
+
+def _cmd_cycle_start(args: argparse.Namespace) -> int:
+    params: dict[str, Any] = {"settings": _settings(args.set)}
+    if args.scenario is not None:
+        params["scenario"] = args.scenario
+    if args.seed is not None:
+        params["seed"] = args.seed
+
+    async def main() -> dict[str, Any]:
+        async with _client(args) as client:
+            return await _start_and_follow(
+                client, params, wait=args.wait, show=not args.json and sys.stderr.isatty()
+            )
+
+    outcome = _run(main)
+    if not args.wait:
+        started = outcome["started"]
+        if args.json:
+            _print_json(started)
+        else:
+            print(f"started run {started['run_id']} ({started['path']})")
+        return 0
+    summary = _summary(outcome["record"], outcome["path"])
+    if args.json:
+        _print_json(summary)
+    else:
+        _print_summary(summary)
+    return 0 if summary["status"] == "succeeded" else 1
+
+
+def _cmd_cycle_verb(args: argparse.Namespace) -> int:
+    params = {"reason": args.reason} if args.verb in ("abort", "estop") else {}
+
+    async def main() -> Any:
+        async with _client(args) as client:
+            return await client.call(args.verb, params)
+
+    reply = _run(main)
+    if args.json:
+        _print_json(reply)
+    else:
+        line = f"state {reply['state']}"
+        if reply.get("stage"):
+            line += f", stage {reply['stage']}"
+        if reply.get("run_id"):
+            line += f", run {reply['run_id']}"
+        if reply.get("last_error"):
+            line += f", last error: {reply['last_error']}"
+        print(line)
+    return 0
+
+
+def _cmd_cycle_watch(args: argparse.Namespace) -> int:
+    async def main() -> None:
+        async with _client(args) as client:
+            async for event in client.watch():
+                if args.json:
+                    print(json.dumps(event), flush=True)
+                else:
+                    stamp = time.strftime("%H:%M:%S", time.localtime(event.get("time", 0)))
+                    rest = {k: v for k, v in event.items() if k not in ("event", "time", "state")}
+                    print(f"{stamp} {event.get('event')} {json.dumps(rest)}", flush=True)
+
+    try:
+        _run(main)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def _cmd_drivers(args: argparse.Namespace) -> int:
+    async def main() -> Any:
+        async with _client(args) as client:
+            return await client.call("drivers")
+
+    reply = _run(main)
+    if args.json:
+        _print_json(reply)
+        return 0
+    for kind, info in reply["drivers"].items():
+        health = "alive" if info["alive"] else "LOST"
+        state = info.get("state", {})
+        detail = ", ".join(
+            f"{k}={v}"
+            for k, v in state.items()
+            if k in ("on", "warm", "position", "moving", "homed", "protective_stop", "busy")
+        )
+        print(f"{kind:10s} {health:6s} {info['backend']}/{info['node']}  {detail}")
+    return 0
+
+
+def _cmd_runs_list(args: argparse.Namespace) -> int:
+    async def main() -> Any:
+        async with _client(args) as client:
+            return await client.call("runs", {"limit": args.limit})
+
+    reply = _run(main)
+    if args.json:
+        _print_json(reply)
+        return 0
+    for run in reply["runs"]:
+        print(f"{run.get('run_id')}  {run.get('status', '?'):11s}  {run.get('label', '')}")
+    if not reply["runs"]:
+        print(f"no runs in {reply['root']}")
+    return 0
+
+
+def _cmd_runs_show(args: argparse.Namespace) -> int:
+    async def main() -> Any:
+        async with _client(args) as client:
+            return await client.call("run", {"run_id": args.run})
+
+    reply = _run(main)
+    report = Path(reply["path"]) / "report.html"
+    if args.open:
+        if not report.exists():
+            raise UserError(f"{args.run} has no report.html (yet)")
+        print(report)
+        if os.environ.get("DISPLAY") or sys.platform == "darwin":
+            webbrowser.open(report.as_uri())
+        return 0
+    if args.json:
+        _print_json(reply)
+    else:
+        _print_summary(_summary(reply["record"], reply["path"]))
+    return 0
+
+
+# --- demo ------------------------------------------------------------------------------------
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    """The main job: a daemon on the embedded simulated cell, one cycle through its client."""
+    from ._bus import tune_allocator
+    from ._client import DaemonClient
+    from ._config import ZenohSettings, default_config, zenoh_config
+    from ._daemon import Daemon
+
+    tune_allocator()
+    port = _free_port()
+    config = default_config().with_overrides([f"run_store.path={args.out}"])
+    config = config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
+    params: dict[str, Any] = {
+        "scenario": args.scenario,
+        "seed": args.seed,
+        "settings": _settings(args.set),
+    }
+    show = not args.json and sys.stderr.isatty()
+
+    async def main() -> dict[str, Any]:
+        daemon = Daemon(config)
+        stop = asyncio.Event()
+        async with AsyncExitStack() as stack:
+            serving = asyncio.create_task(daemon.serve(stop))
+
+            async def shut_down() -> None:
+                stop.set()
+                await serving
+
+            stack.push_async_callback(shut_down)
+            ready = asyncio.create_task(daemon.ready.wait())
+            await asyncio.wait({ready, serving}, return_when=asyncio.FIRST_COMPLETED)
+            if serving.done():
+                ready.cancel()
+                serving.result()  # raises the start-up failure
+            client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+            client = DaemonClient(zenoh_config(client_settings), config.cell, timeout=30.0)
+            async with client:
+                return await _start_and_follow(client, params, wait=True, show=show)
+
+    if show:
+        print(
+            f"demo: one cycle of {args.scenario} (seed {args.seed}) on the simulated cell",
+            file=sys.stderr,
+        )
+    outcome = _run(main)
+    summary = _summary(outcome["record"], outcome["path"])
+    if args.json:
+        _print_json(summary)
+    else:
+        _print_summary(summary)
+    return 0 if summary["status"] == "succeeded" else 1
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+# --- evaluate --scenarios -------------------------------------------------------------------
+
+
+def evaluate_scenarios_command(args: argparse.Namespace) -> int:
+    """``clutterscope evaluate --scenarios ...``: full cycles, Table 1 and Table 2."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from clutterscope.sim import list_scenarios
+
+    from ._bus import tune_allocator
+    from ._evaluate import evaluate_scenarios, summarise
+    from ._offline import parse_params
+
+    known = [name for name, _ in list_scenarios()]
+    names = known if args.scenarios == "all" else [n.strip() for n in args.scenarios.split(",")]
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise UserError(f"unknown scenario(s) {unknown}; choose from {', '.join(known)} or all")
+    if args.seeds < 1:
+        raise UserError("--seeds must be at least 1")
+    settings: dict[str, Any] = {
+        "detector": args.detector or "kmeans-ae",
+        "detector_params": parse_params(args.param),
+        "planner": args.planner,
+    }
+    tune_allocator()
+    seeds = list(range(args.seeds))
+    console = Console(stderr=True)
+    progress = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+        disable=args.json or not sys.stderr.isatty(),
+    )
+    with progress:
+        task = progress.add_task("starting", total=len(names) * len(seeds))
+
+        def on_event(scenario: str, seed: int, event: dict[str, Any]) -> None:
+            name = str(event.get("event", ""))
+            parts = name.split(".")
+            if name.startswith("cycle.") and parts[-1] == "started":
+                progress.update(task, description=f"{scenario} seed {seed}: {parts[1]}")
+            elif name in ("cycle.succeeded", "cycle.failed", "cycle.stopped"):
+                progress.advance(task)
+
+        outcomes = _run(
+            lambda: evaluate_scenarios(
+                names,
+                seeds,
+                runs=args.out,
+                settings=settings,
+                ablation=args.ablation,
+                on_event=on_event,
+            )
+        )
+    summaries = summarise(outcomes)
+    if args.json:
+        _print_json([s.to_dict() for s in summaries])
+    else:
+        _print_tables(summaries, settings, ablation=args.ablation)
+    failed = [o for o in outcomes if o.status != "succeeded"]
+    for o in failed:
+        print(f"{o.scenario} seed {o.seed}: {o.status} ({o.cause}) {o.run_path}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _print_tables(summaries: list[Any], settings: dict[str, Any], *, ablation: bool) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from ._evaluate import PAPER_TABLE_1, PAPER_TABLE_2
+
+    def ms(summary: Any, name: str, spec: str) -> str:
+        mean, spread = summary.stat(name)
+        if mean is None:
+            return "n/a"
+        return f"{format(mean, spec)} ± {format(spread, spec)}"
+
+    seeds = max(len(s.cycles) for s in summaries)
+    one = Table(
+        title=f"Table 1: exposed anomaly pixels, {settings['planner']}, "
+        f"mean ± sd over {seeds} seed(s)"
+    )
+    for column in ("scenario", "before (px)", "after (px)", "change %", "paper change %"):
+        one.add_column(column, justify="left" if column == "scenario" else "right")
+    two = Table(title=f"Table 2: detection, {settings['detector']}, mean ± sd over {seeds} seed(s)")
+    columns = ["scenario", "AUC ROC", "paper", "AUC PR", "paper"]
+    if ablation:
+        columns += ["ablation ROC", "ablation PR"]
+    for column in columns:
+        two.add_column(column, justify="left" if column == "scenario" else "right")
+    for s in summaries:
+        paper_change = PAPER_TABLE_1.get(s.scenario, (None, None, None))[2]
+        one.add_row(
+            s.scenario,
+            ms(s, "exposed_before_px", ".0f"),
+            ms(s, "exposed_after_px", ".0f"),
+            ms(s, "exposure_change_pct", "+.1f"),
+            "n/a" if paper_change is None else f"{paper_change:+.1f}",
+        )
+        roc, pr = PAPER_TABLE_2.get(s.scenario, (None, None))
+        row = [s.scenario, ms(s, "auc_roc", ".4f"), f"{roc}", ms(s, "auc_pr", ".4f"), f"{pr}"]
+        if ablation:
+            row += [ms(s, "ablation_auc_roc", ".4f"), ms(s, "ablation_auc_pr", ".4f")]
+        two.add_row(*row)
+    console = Console()
+    console.print(one)
+    console.print(two)
