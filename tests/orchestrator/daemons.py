@@ -16,9 +16,7 @@ from clutterscope.orchestrator._daemon import Daemon
 def daemon_config(runs: Path, port: int | None = None, *overrides: str) -> DaemonConfig:
     port = port or free_port()
     config = default_config().with_overrides([f"run_store.path={runs}", *overrides])
-    return config.model_copy(
-        update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])}
-    )
+    return config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
 
 
 class DaemonThread:

@@ -3,29 +3,27 @@
 from __future__ import annotations
 
 import asyncio
-import json
 from collections.abc import AsyncIterator
 
 import numpy as np
 import pytest
+from buses import free_port, loopback
 
 from clutterscope.drivers import (
     Arm,
     DriverCommandError,
-    DriverConnectError,
     Lamp,
     Pushbroom,
     Rail,
     Tof,
 )
-from clutterscope.drivers.mock import MockLamp, MockLampConfig, MockPushbroom, MockRail, SimulatedCell
-from clutterscope.drivers import SimClock
+from clutterscope.drivers.mock import (
+    SimulatedCell,
+)
 from clutterscope.orchestrator._bus import Bus, Request, RpcError
 from clutterscope.orchestrator._errors import NoResponder, RemoteError, RequestTimeout
 from clutterscope.orchestrator._nodes import DriverNode
 from clutterscope.orchestrator._proxies import PROXIES
-
-from buses import free_port, loopback
 
 
 @pytest.fixture
@@ -107,7 +105,9 @@ async def test_proxies_satisfy_the_driver_protocols_and_drive_the_cell(cell_on_b
     for proxy in proxies.values():
         await proxy.__aenter__()
     try:
-        lamp, rail, camera, tof, arm = (proxies[k] for k in ("lamp", "rail", "pushbroom", "tof", "arm"))
+        lamp, rail, camera, tof, arm = (
+            proxies[k] for k in ("lamp", "rail", "pushbroom", "tof", "arm")
+        )
         assert isinstance(lamp, Lamp) and isinstance(rail, Rail) and isinstance(camera, Pushbroom)
         assert isinstance(tof, Tof) and isinstance(arm, Arm)
         await lamp.ensure_on()
@@ -131,7 +131,7 @@ async def test_proxies_satisfy_the_driver_protocols_and_drive_the_cell(cell_on_b
             lines.append(line)
         await mover
         assert len(lines) > 5
-        assert np.all(np.diff([l.seq for l in lines]) == 1)
+        assert np.all(np.diff([line.seq for line in lines]) == 1)
         assert lines[-1].rail_position == pytest.approx(0.32, abs=0.002)
         q = arm.joints.copy()
         q[0] += 0.05

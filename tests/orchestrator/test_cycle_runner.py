@@ -1,8 +1,8 @@
 """The cycle runner's verbs, faults and backstop, with fast stand-in stages on real mocks.
 
-The stages here command real mock devices (on a clock ten times real time, so that moves still take time to
-interrupt) and call the checkpoint as the real stages do; the real stages are exercised end
-to end in test_daemon.py.
+The stages here command real mock devices (on a clock ten times real time, so that moves
+still take time to interrupt) and call the checkpoint as the real stages do; the real stages
+run end to end in test_stages.py and test_split_cell.py.
 """
 
 from __future__ import annotations

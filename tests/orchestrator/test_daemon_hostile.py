@@ -17,8 +17,20 @@ pytestmark = pytest.mark.slow
 CELL = "sim-cell"
 
 VERBS = {
-    "orchestrator": ["start", "pause", "resume", "stop", "abort", "estop", "reset", "status",
-                     "drivers", "runs", "run", "job"],
+    "orchestrator": [
+        "start",
+        "pause",
+        "resume",
+        "stop",
+        "abort",
+        "estop",
+        "reset",
+        "status",
+        "drivers",
+        "runs",
+        "run",
+        "job",
+    ],
     "lamp": ["ensure_on", "ensure_off", "wait_for_warm", "job", "describe"],
     "rail": ["home", "move_to", "wait_for_idle", "stop", "job", "describe"],
     "pushbroom": ["start_stream", "dark_reference", "stop", "job", "describe"],
@@ -30,8 +42,9 @@ KEYS = [(c, v) for c, verbs in VERBS.items() for v in verbs]
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
-    lambda children: st.lists(children, max_size=4)
-    | st.dictionaries(st.text(max_size=8), children, max_size=4),
+    lambda children: (
+        st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4)
+    ),
     max_leaves=12,
 )
 # Objects with at least one key no verb knows: every model refuses unknown fields.
@@ -74,7 +87,9 @@ def ask(session, key: str, payload: bytes | None, timeout: float = 5.0):
 
 
 def snapshot(session) -> dict:
-    status = json.loads(ask(session, f"clutterscope/{CELL}/orchestrator/rpc/status", None).ok.payload.to_bytes())
+    status = json.loads(
+        ask(session, f"clutterscope/{CELL}/orchestrator/rpc/status", None).ok.payload.to_bytes()
+    )
     rail = json.loads(ask(session, f"clutterscope/{CELL}/rail/state", None).ok.payload.to_bytes())
     arm = json.loads(ask(session, f"clutterscope/{CELL}/arm/state", None).ok.payload.to_bytes())
     return {
@@ -100,10 +115,13 @@ def test_hostile_payloads_get_error_replies_on_every_verb(session, daemon, targe
     assert body["message"]
 
 
-@settings(max_examples=50, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(component=st.sampled_from(sorted(VERBS)),
-       verb=st.text(alphabet="abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=12))
+@settings(
+    max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    component=st.sampled_from(sorted(VERBS)),
+    verb=st.text(alphabet="abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=12),
+)
 def test_unknown_verbs_get_an_error_naming_the_known_ones(session, daemon, component, verb):
     if verb in VERBS[component]:
         return
@@ -115,7 +133,9 @@ def test_unknown_verbs_get_an_error_naming_the_known_ones(session, daemon, compo
 
 def test_huge_payloads_are_refused_before_parsing(session, daemon):
     for component, verb in [("orchestrator", "start"), ("rail", "move_to"), ("sim", "tof_truth")]:
-        reply = ask(session, f"clutterscope/{CELL}/{component}/rpc/{verb}", b"{" + b" " * (4 << 20) + b"}")
+        reply = ask(
+            session, f"clutterscope/{CELL}/{component}/rpc/{verb}", b"{" + b" " * (4 << 20) + b"}"
+        )
         assert json.loads(reply.err.payload.to_bytes())["code"] == "too_large"
 
 

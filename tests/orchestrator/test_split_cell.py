@@ -23,14 +23,20 @@ import zenoh
 from buses import free_port
 
 from clutterscope.orchestrator._client import DaemonClient
-from clutterscope.orchestrator._config import ZenohSettings, load_config, zenoh_config
+from clutterscope.orchestrator._config import load_config, zenoh_config
 
 pytestmark = pytest.mark.slow
 
 KINDS = ("lamp", "rail", "pushbroom", "tof", "arm")
 CLI = [sys.executable, "-m", "clutterscope.orchestrator.cli"]
-FAST = {"detector": "rx", "pushes": 1, "passes": 1, "rescan": "tof", "scan_speed": 0.05,
-        "reference_lines": 20}
+FAST = {
+    "detector": "rx",
+    "pushes": 1,
+    "passes": 1,
+    "rescan": "tof",
+    "scan_speed": 0.05,
+    "reference_lines": 20,
+}
 
 
 @pytest.fixture(scope="module")
@@ -60,8 +66,12 @@ def cell_yaml(workdir, router) -> Path:
         "zenoh": session,
         "node_zenoh": session,
         "drivers": {k: {"backend": "mock", "node": "remote"} for k in KINDS},
-        "simulation": {"scenario": "lemons-bags", "seed": 0, "time_scale": 3.0,
-                       "lamp_time_constant": 0.5},
+        "simulation": {
+            "scenario": "lemons-bags",
+            "seed": 0,
+            "time_scale": 3.0,
+            "lamp_time_constant": 0.5,
+        },
         "cycle": {"detector": "rx", "pushes": 1, "passes": 1, "rescan": "tof"},
         "run_store": {"path": str(tmp_path / "runs")},
     }
@@ -78,10 +88,12 @@ class Processes:
         self.files: dict[str, Any] = {}
 
     def start(self, name: str, *args: str) -> None:
-        log = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 -- closed with the process
+        log = open(self.logs / f"{name}.log", "ab")
         self.files[name] = log
         self.procs[name] = subprocess.Popen(
-            [*CLI, "-v", *args, "--config", str(self.config)], stdout=log, stderr=log,
+            [*CLI, "-v", *args, "--config", str(self.config)],
+            stdout=log,
+            stderr=log,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
 
@@ -100,7 +112,7 @@ class Processes:
     def terminate_all(self) -> None:
         for proc in self.procs.values():
             proc.send_signal(signal.SIGTERM)
-        for name, proc in self.procs.items():
+        for proc in self.procs.values():
             try:
                 proc.wait(20)
             except subprocess.TimeoutExpired:
@@ -162,8 +174,8 @@ async def connect(config: Path, wait: float = 180.0) -> DaemonClient:
         await asyncio.sleep(1.0)
 
 
-async def wait_for_state(client: DaemonClient, states: set[str], timeout: float) -> dict:
-    deadline = time.monotonic() + timeout
+async def wait_for_state(client: DaemonClient, states: set[str], within: float) -> dict:
+    deadline = time.monotonic() + within
     while True:
         status = await client.call("status")
         if status["state"] in states and not (status["state"] == "IDLE" and status["elapsed_s"]):
@@ -207,7 +219,7 @@ async def test_killing_the_pushbroom_mid_scan_faults_the_cycle_and_reset_recover
         await asyncio.sleep(0.2)
         started = await client.call("start", {"settings": {**FAST, "scan_speed": 0.02}})
         run_path = Path(started["path"])
-        while not list(run_path.glob("scan/pass_0.hdr")):
+        while not (run_path / "scan" / "pass_0.hdr").exists():  # noqa: ASYNC110
             await asyncio.sleep(0.05)
         await asyncio.sleep(1.0)  # lines are flowing
         killed = time.monotonic()
