@@ -20,10 +20,12 @@ peak RSS over the phase, and the CPU time and minor page faults per line of each
 Then the checks of the written pass: the ENVI file, opened with spectral, holds --lines lines
 equal to those sent, in order, and the camera's sequence numbers are consecutive.
 
---mallopt runs both processes with glibc's mmap and trim thresholds raised (`tune_malloc`),
-the proposed deployment fix; --profile DIR writes cProfile statistics of both processes.
+Both processes raise glibc's mmap and trim thresholds as `clutterscope daemon` and
+`clutterscope driver serve` do (`clutterscope.orchestrator._bus.tune_allocator`); --untuned
+keeps glibc's defaults, for the comparison. --profile DIR writes cProfile statistics of both
+processes.
 
-Run: .venv/bin/python benchmarks/bench_line_stream.py [--lines 3000] [--repeat N] [--mallopt]
+Run: .venv/bin/python benchmarks/bench_line_stream.py [--lines 3000] [--repeat N] [--untuned]
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ from clutterscope.drivers import (
     SimClock,
 )
 from clutterscope.drivers.mock import MockPushbroom
-from clutterscope.orchestrator._bus import Bus, Request
+from clutterscope.orchestrator._bus import Bus, Request, tune_allocator
 from clutterscope.orchestrator._nodes import DriverNode
 from clutterscope.orchestrator._proxies import PushbroomProxy
 from clutterscope.orchestrator._runstore import EnviLineWriter, RunStore
@@ -184,21 +186,6 @@ async def produce(port: int, seed: int) -> None:
 
 
 # -- the consumer (this process) -----------------------------------------------------------
-
-
-def tune_malloc() -> None:
-    """Keep glibc from handing 350 kB line buffers back to the kernel after every line.
-
-    By default glibc serves each fresh 350 kB buffer from a new mapping or trims the heap
-    top after freeing it, so every line's buffers fault their pages in again (about 155
-    minor faults a line in the producer). A 4 MB mmap threshold and a 256 MB trim threshold
-    keep the freed buffers for reuse; the same as MALLOC_MMAP_THRESHOLD_ and
-    MALLOC_TRIM_THRESHOLD_ in the environment.
-    """
-    libc = ctypes.CDLL("libc.so.6")
-    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
-    if not (libc.mallopt(m_mmap_threshold, 4 << 20) and libc.mallopt(m_trim_threshold, 256 << 20)):
-        raise RuntimeError("mallopt refused the thresholds")
 
 
 def minor_faults() -> int:
@@ -392,7 +379,7 @@ async def consume(port: int, args: argparse.Namespace, root: Path) -> None:
               f"{consumer_faults:>7.0f} +{producer_faults:>4.0f}")  # fmt: skip
     print("CPU ms/line and minor page faults/line: consumer + producer process, every thread"
           " (on a shared machine the rate moves with the load, the cost per line much less);"
-          f" glibc malloc {'tuned (--mallopt)' if args.mallopt else 'as deployed'}")  # fmt: skip
+          f" glibc malloc {'defaults' if args.untuned else 'tuned as deployed'}")  # fmt: skip
     verdict = "meets" if envi_best.rate() >= BAR and envi_best.lost == 0 else "misses"
     print(f"bar: {BAR:.0f} lines/s (100 x {CAMERA_RATE} lines/s) with 0 lost: the node -> proxy"
           f" -> ENVI path {verdict} it")  # fmt: skip
@@ -411,8 +398,8 @@ def start_producer(port: int, args: argparse.Namespace) -> subprocess.Popen[str]
                "--seed", str(args.seed)]  # fmt: skip
     if args.profile:
         command += ["--profile", str(args.profile)]
-    if args.mallopt:
-        command += ["--mallopt"]
+    if args.untuned:
+        command += ["--untuned"]
     child = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     assert child.stdout is not None
     if child.stdout.readline().strip() != READY:
@@ -444,7 +431,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, help="keep the run folder here (default: temp)")
     parser.add_argument("--profile", type=Path, help="write cProfile stats of both sides here")
-    parser.add_argument("--mallopt", action="store_true", help="both sides: see tune_malloc")
+    parser.add_argument(
+        "--untuned", action="store_true", help="glibc's malloc defaults (see tune_allocator)"
+    )
     parser.add_argument("--produce", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -453,8 +442,8 @@ def main() -> None:
     if args.repeat < 1:
         parser.error("--repeat must be at least 1")
 
-    if args.mallopt:
-        tune_malloc()
+    if not args.untuned:
+        tune_allocator()
     if args.produce:
         profiled(args.profile, "producer", lambda: asyncio.run(produce(args.port, args.seed)))
         return

@@ -80,9 +80,10 @@ def decode_line(data: bytes) -> LineFrame:
     if len(data) != expected:
         raise WireError(f"line frame of {len(data)} B, its header says {expected}")
     counts = np.frombuffer(data, dtype="<u2", offset=_LINE.size).reshape(pixels, bands)
-    line = PushbroomLine(
-        seq=seq, timestamp=timestamp, rail_position=position, counts=counts.astype(np.uint16)
-    )
+    # A read-only view of the payload where the host is little-endian (no second copy of a
+    # 350 kB line); a native copy elsewhere.
+    native = counts if counts.dtype == np.uint16 else counts.astype(np.uint16)
+    line = PushbroomLine(seq=seq, timestamp=timestamp, rail_position=position, counts=native)
     return LineFrame(job=job, index=index, line=line)
 
 
