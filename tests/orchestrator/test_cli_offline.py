@@ -153,10 +153,19 @@ def test_plugins_lists_the_built_in_rx_with_its_distribution(capsys):
     assert isinstance(document["broken"], list)
 
 
-def test_demo_runs_offline_detection_on_a_generated_scene(tmp_path, capsys):
-    summary = run_json(capsys, "demo", "--out", str(tmp_path))
-    assert summary["auc_roc"] > 0.9
-    assert Path(summary["heatmap"]).is_file()
+@pytest.mark.slow
+def test_demo_runs_one_full_cycle_through_the_daemon_and_summarises_it(tmp_path, capsys):
+    # The short cycle (rx, one pass, ToF-only rescan, one push); `make demo` runs the full one.
+    fast = ["detector=rx", "passes=1", "rescan=tof", "pushes=1", "scan_speed=0.03"]
+    args = ["demo", "--out", str(tmp_path), "--scenario", "blocks"]
+    summary = run_json(capsys, *args, *(x for item in fast for x in ("--set", item)))
+    assert summary["status"] == "succeeded", summary["cause"]
+    assert summary["scenario"] == "blocks" and summary["seed"] == 0
+    assert 0.5 < summary["auc_roc"] <= 1.0
+    assert summary["exposed_before_px"] > 0 and summary["exposed_after_px"] is not None
+    assert Path(summary["report"]).is_file()
+    record = json.loads((Path(summary["path"]) / "run.json").read_text())
+    assert [t["to"] for t in record["transitions"]][-1] == "IDLE"
 
 
 @pytest.mark.data
