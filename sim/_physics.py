@@ -55,6 +55,12 @@ WHITE_TILE_THICKNESS = 0.010
 
 _TIME_STEP = 1.0 / 240.0
 _RAY_CHUNK = 16383  # pybullet returns at most MAX_RAY_INTERSECTION_BATCH_SIZE - 1 = 16383 hits
+#: Rays whose slab tests against the bodies' bounding boxes run together (bounds temporaries).
+_CULL_CHUNK = 2048
+#: Margin around every body's bounding box when culling rays, m. Bullet's ray test against a
+#: convex shape (conservative advancement, btGjkConvexCast) reports a hit once the ray comes
+#: within 1 mm of it, so a ray that passes up to 1 mm outside a box may still hit its body.
+_CULL_PAD = 1.5e-3
 _SETTLE_SPEED = 0.004  # m/s: below this every body counts as at rest
 _SETTLE_MAX_TIME = 4.0  # s of simulated time
 #: Half extents of the closed gripper's box, m (2 cm x 2 cm x 6 cm).
@@ -176,6 +182,12 @@ class SimObject:
     texture_frequency: FloatArray = field(repr=False)
 
 
+def rotation_matrix(quaternion: npt.ArrayLike) -> FloatArray:
+    """(3, 3) rotation of an xyzw quaternion, computed by Bullet exactly as for its bodies."""
+    q = np.asarray(quaternion, dtype=np.float64).tolist()
+    return np.asarray(pybullet.getMatrixFromQuaternion(q)).reshape(3, 3)
+
+
 def _fruit_spheres(semi_axes: tuple[float, float, float]) -> tuple[float, float, float]:
     """Radius of the body sphere, offset and radius of the two end spheres, m."""
     a, b, c = semi_axes
@@ -221,6 +233,13 @@ class PileWorld:
         c.setTimeStep(_TIME_STEP)
         c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         self.sim_time = 0.0
+        # Bumped whenever the physics state may change (a step, or the raw client handed out):
+        # caches of body bounds here and of shading in the renderer are valid for one revision.
+        self._revision = 0
+        self._bounds: tuple[int, FloatArray, FloatArray] | None = None
+        self.cull_rays = True
+        """Whether :meth:`ray_cast` cuts rays short by default (False: full-length rays, the
+        slower reference path, for comparisons)."""
         # The closed gripper while the arm is down: (body, constraint, pivot of the constraint).
         self._gripper: tuple[int, int, FloatArray] | None = None
         self._build_static()
@@ -232,7 +251,26 @@ class PileWorld:
 
     @property
     def client(self) -> BulletClient:
-        """The world's pybullet client (raises once closed)."""
+        """The world's pybullet client (raises once closed).
+
+        Handing it out counts as a possible change of the physics state (a caller may move
+        bodies through it), so it advances :attr:`revision`.
+        """
+        self._revision += 1
+        return self._reader()
+
+    @property
+    def revision(self) -> int:
+        """A counter that changes whenever the physics state may have changed.
+
+        It advances on every :meth:`step` (so on settling and pushes) and whenever
+        :attr:`client` is handed out; caches derived from body poses (the renderer's shading
+        tables, the ray caster's bounding boxes) stay valid while it is unchanged.
+        """
+        return self._revision
+
+    def _reader(self) -> BulletClient:
+        """The client for calls that only read the state (does not advance the revision)."""
         if self._client is None:
             raise RuntimeError("PileWorld is closed; create a new one")
         return self._client
@@ -361,6 +399,7 @@ class PileWorld:
         for _ in range(n):
             c.stepSimulation()
         self.sim_time += n * _TIME_STEP
+        self._revision += 1
 
     def settle(self, max_time: float = _SETTLE_MAX_TIME) -> float:
         """Step until every object is at rest (or ``max_time`` of simulated time passed).
@@ -388,7 +427,7 @@ class PileWorld:
         Returns:
             ``{object_id: (position (3,) m, quaternion (4,) xyzw)}``.
         """
-        c = self.client
+        c = self._reader()
         out: dict[int, tuple[FloatArray, FloatArray]] = {}
         for o in [self.white_tile, *self.objects]:
             p, q = c.getBasePositionAndOrientation(o.body_id)
@@ -409,14 +448,35 @@ class PileWorld:
         return m
 
     def ray_cast(
-        self, origins: npt.ArrayLike, directions: npt.ArrayLike, max_range: float = 3.0
+        self,
+        origins: npt.ArrayLike,
+        directions: npt.ArrayLike,
+        max_range: float = 3.0,
+        *,
+        cull: bool | None = None,
     ) -> tuple[FloatArray, IntArray, FloatArray]:
         """Cast rays into the world with ``rayTestBatch``.
+
+        Bullet's cost per ray grows with how far the ray runs past what it could hit (a 3 m
+        ray over the pile costs three to four times one ending under the pile). So by default
+        (see :attr:`cull_rays`) each ray keeps its origin but ends early: numpy slab tests
+        against every body's bounding box, padded by Bullet's 1 mm hit tolerance, find where
+        the ray leaves the last box it crosses, and Bullet casts up to there (or up to the
+        table plane, if nearer). A ray that crosses no box meets at most the table plane
+        (z = 0), intersected analytically. Bullet's ray test against a convex shape advances
+        from the ray's origin by the same steps whatever the ray's length, and every hit lies
+        inside a box, so this finds the hits of full-length rays: on the cameras' rays of
+        every scenario the same body on every pixel (checked on ~3 million rays), hit points
+        equal to ~1e-14 m; only a ray that grazes a body within Bullet's tolerance can flip
+        (as it does under a 1e-9 m change of the ray on either path).
 
         Args:
             origins: (N, 3) ray origins, m.
             directions: (N, 3) ray directions (need not be unit length).
             max_range: ray length, m.
+            cull: end rays early as above; False casts every ray its full length through
+                Bullet (the reference it is tested against); None follows
+                :attr:`cull_rays`.
 
         Returns:
             ``(points, object_ids, normals)``: (N, 3) hit points (NaN on a miss), (N,) object
@@ -426,26 +486,15 @@ class PileWorld:
         o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        to = o + max_range * d
         n = len(o)
-        bodies = np.empty(n, dtype=np.int64)
-        fraction = np.empty(n, dtype=np.float64)
-        normals = np.empty((n, 3), dtype=np.float64)
-        c = self.client
-        for start in range(0, n, _RAY_CHUNK):
-            stop = min(start + _RAY_CHUNK, n)
-            # pybullet is built with numpy support: contiguous arrays skip a slow tolist().
-            res = c.rayTestBatch(
-                np.ascontiguousarray(o[start:stop]),
-                np.ascontiguousarray(to[start:stop]),
-                numThreads=0,
-            )
-            bodies[start:stop] = [r[0] for r in res]
-            fraction[start:stop] = [r[2] for r in res]
-            normals[start:stop] = [r[4] for r in res]
+        if not (self.cull_rays if cull is None else cull):
+            bodies, fraction, normals = self._bullet_rays(o, max_range * d)
+            t = fraction * max_range
+        else:
+            bodies, t, normals = self._culled_ray_cast(o, d, max_range)
         hit = bodies >= 0
-        # Recompute points from the hit fraction: cheaper than converting pybullet's tuples.
-        points = o + (fraction * max_range)[:, None] * d
+        # Recompute points from the hit distance: cheaper than converting pybullet's tuples.
+        points = o + t[:, None] * d
         points[~hit] = np.nan
         normals[~hit] = np.nan
         lut = self._body_to_object_id()
@@ -457,6 +506,147 @@ class PileWorld:
             table[keys] = vals
             ids[hit] = table[bodies[hit]]
         return points, ids, normals
+
+    def _culled_ray_cast(
+        self, o: FloatArray, d: FloatArray, max_range: float
+    ) -> tuple[IntArray, FloatArray, FloatArray]:
+        """:meth:`ray_cast` of unit rays with Bullet's segments cut short: bodies, t, normals."""
+        n = len(o)
+        bodies = np.full(n, -1, dtype=np.int64)
+        t = np.full(n, np.nan)
+        normals = np.full((n, 3), np.nan)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_plane = -o[:, 2] / d[:, 2]
+        on_plane = np.isfinite(t_plane) & (t_plane >= 0.0) & (t_plane <= max_range)
+        # Nothing past the table plane can be hit first: the plane stops every ray reaching it.
+        end = np.where(on_plane, np.minimum(t_plane + _CULL_PAD, max_range), max_range)
+        enter, leave = self._box_spans(o, d, max_range)
+        # One segment per ray, from its own origin (Bullet's conservative advancement then
+        # visits the same points as on the full ray) to where it leaves the last box. Ending
+        # it sooner, where the first box is left, saves ~5 % but changes a few hits in a
+        # million: on a ray that grazes a body, an advancement step can land past that end.
+        idx = np.flatnonzero(np.isfinite(enter) & ~(on_plane & (t_plane < enter)))
+        if len(idx):
+            length = np.minimum(leave[idx], end[idx])
+            hb, hf, hn = self._bullet_rays(o[idx], length[:, None] * d[idx])
+            bodies[idx] = hb
+            t[idx] = hf * length
+            normals[idx] = hn
+        plane = on_plane & (bodies < 0)
+        bodies[plane] = self.table_body
+        t[plane] = t_plane[plane]
+        # Bullet reports the plane's normal facing the ray's side.
+        normals[plane] = 0.0
+        normals[plane, 2] = np.where(o[plane, 2] >= 0.0, 1.0, -1.0)
+        return bodies, t, normals
+
+    def _bullet_rays(
+        self, start: FloatArray, delta: FloatArray
+    ) -> tuple[IntArray, FloatArray, FloatArray]:
+        """Closest hits on segments start -> start + delta: bodies (-1: none), fraction, normal."""
+        n = len(start)
+        bodies = np.empty(n, dtype=np.int64)
+        fraction = np.empty(n, dtype=np.float64)
+        normals = np.empty((n, 3), dtype=np.float64)
+        c = self._reader()
+        for lo in range(0, n, _RAY_CHUNK):
+            hi = min(lo + _RAY_CHUNK, n)
+            # pybullet is built with numpy support: contiguous arrays skip a slow tolist().
+            res = c.rayTestBatch(
+                np.ascontiguousarray(start[lo:hi]),
+                np.ascontiguousarray(start[lo:hi] + delta[lo:hi]),
+                numThreads=0,
+            )
+            bodies[lo:hi] = [r[0] for r in res]
+            fraction[lo:hi] = [r[2] for r in res]
+            normals[lo:hi] = [r[4] for r in res]
+        return bodies, fraction, normals
+
+    def _body_bounds(self) -> tuple[FloatArray, FloatArray]:
+        """Padded (M, 3) lower and upper corners of every body's bounding box but the plane.
+
+        Cached for one :attr:`revision`: fetching them costs ~4 us a body, as much as
+        casting a few rays, and a pass casts hundreds of lines of a still world.
+        """
+        if self._bounds is not None and self._bounds[0] == self._revision:
+            return self._bounds[1], self._bounds[2]
+        c = self._reader()
+        lo: list[tuple[float, float, float]] = []
+        hi: list[tuple[float, float, float]] = []
+        for k in range(c.getNumBodies()):
+            body = c.getBodyUniqueId(k)
+            if body == self.table_body:
+                continue
+            for link in range(-1, c.getNumJoints(body)):
+                a, b = c.getAABB(body, link)
+                lo.append(a)
+                hi.append(b)
+        lower = np.asarray(lo, dtype=np.float64).reshape(-1, 3) - _CULL_PAD
+        upper = np.asarray(hi, dtype=np.float64).reshape(-1, 3) + _CULL_PAD
+        self._bounds = (self._revision, lower, upper)
+        return lower, upper
+
+    def _box_spans(
+        self, o: FloatArray, d: FloatArray, max_range: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """Per unit ray: where it first enters a body's box and where it leaves the last one.
+
+        NaN where the ray meets no box within ``max_range``. Slab tests, a chunk of rays at a
+        time against only the boxes under the chunk's footprint, which keeps temporaries small
+        and the work near one box test per ray and nearby body.
+        """
+        n = len(o)
+        enter = np.full(n, np.nan)
+        leave = np.full(n, np.nan)
+        lower, upper = self._body_bounds()
+        if not len(lower):
+            return enter, leave
+        z_lo, z_hi = float(lower[:, 2].min()), float(upper[:, 2].max())
+        # A tiny stand-in for (near-)zero components keeps the slab arithmetic free of 0 * inf
+        # and finite in float32: a ray parallel to a slab is then inside it or far outside.
+        inv = 1.0 / np.where(np.abs(d) < 1e-30, 1e-30, d)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for s in range(0, n, _CULL_CHUNK):
+                sl = slice(s, s + _CULL_CHUNK)
+                oc, dc, ic = o[sl], d[sl], inv[sl]
+                # Where each ray is between the lowest and the highest box, and its (x, y)
+                # footprint there: only boxes under the chunk's footprint can be met.
+                za, zb = (z_lo - oc[:, 2]) * ic[:, 2], (z_hi - oc[:, 2]) * ic[:, 2]
+                near = np.clip(np.minimum(za, zb), 0.0, max_range)
+                far = np.clip(np.maximum(za, zb), 0.0, max_range)
+                inside = near <= far
+                if not inside.any():
+                    continue
+                xy = oc[inside, :2]
+                dxy = dc[inside, :2]
+                ends = np.concatenate([xy + near[inside, None] * dxy, xy + far[inside, None] * dxy])
+                foot_lo, foot_hi = ends.min(axis=0), ends.max(axis=0)
+                near_boxes = np.flatnonzero(
+                    np.all((lower[:, :2] <= foot_hi) & (upper[:, :2] >= foot_lo), axis=1)
+                )
+                if not len(near_boxes):
+                    continue
+                # float32 is ample: distances err by < 1 um against the 1.5 mm padding.
+                lo_b = lower[near_boxes].astype(np.float32)
+                hi_b = upper[near_boxes].astype(np.float32)
+                oc32, ic32 = oc.astype(np.float32), ic.astype(np.float32)
+                # (boxes, rays) arrays, one axis at a time: the reductions over boxes then run
+                # along whole rows instead of over a short inner axis.
+                t_in = np.zeros((len(near_boxes), len(oc)), dtype=np.float32)
+                t_out = np.full_like(t_in, max_range)
+                for k in range(3):
+                    ta = (lo_b[:, k, None] - oc32[None, :, k]) * ic32[None, :, k]
+                    tb = (hi_b[:, k, None] - oc32[None, :, k]) * ic32[None, :, k]
+                    np.maximum(t_in, np.minimum(ta, tb), out=t_in)
+                    np.minimum(t_out, np.maximum(ta, tb), out=t_out)
+                missed = t_in > t_out
+                t_in[missed] = np.inf
+                first = t_in.min(axis=0)
+                some = np.isfinite(first)
+                enter[sl] = np.where(some, first, np.nan)
+                t_out[missed] = -np.inf
+                leave[sl] = np.where(some, t_out.max(axis=0), np.nan)
+        return enter, leave
 
     @property
     def gripper_lowered(self) -> bool:

@@ -8,6 +8,7 @@ falloff from it. Shadows and inter-reflections are not modelled.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -31,6 +32,7 @@ from ._physics import (
     WHITE_TILE_CENTRE,
     IntArray,
     PileWorld,
+    rotation_matrix,
 )
 from ._spectra import (
     CAMERA_WAVELENGTHS,
@@ -73,13 +75,13 @@ class _Surface:
     classes: npt.NDArray[np.uint8]
     texture: FloatArray  # multiplicative brightness texture, 1 on average
     shading: FloatArray  # cosine x inverse-square falloff, 1 at the table under the lamp
+    rows: IntArray  # row of each hit in _SceneShader.spectra (its object, the mat or the table)
 
 
 class _SceneShader:
     """Looks up object reflectances, texture and illumination for ray hits of one world state."""
 
     def __init__(self, world: PileWorld) -> None:
-        self.world = world
         by_id = world.object_by_id()
         n = max(by_id) + 1
         self.classes = material_classes(world)
@@ -96,8 +98,7 @@ class _SceneShader:
             self.class_of_id[oid] = self.classes.index(o.material)
             self.texture_amp[oid] = get_material(o.material).texture
             p, q = poses[oid]
-            rot = world.client.getMatrixFromQuaternion(q.tolist())
-            self.rot[oid] = np.asarray(rot).reshape(3, 3)
+            self.rot[oid] = rotation_matrix(q.tolist())
             self.pos[oid] = p
             self.phase[oid] = o.texture_phase
             self.freq[oid] = o.texture_frequency
@@ -113,6 +114,12 @@ class _SceneShader:
         self.mat_texture = get_material("black_mat").texture
         self.lamp = np.asarray(LAMP_POSITION, dtype=np.float64)
         self.lamp_ref_dist = self.lamp[2]
+        # Every reflectance a hit can show, one row each: the objects by id, then the mat and
+        # the table, so a block's spectra are one gather.
+        self.mat_row, self.table_row = n, n + 1
+        self.spectra = np.vstack([self.reflectance, self.mat_reflectance, self.table_reflectance])
+        self.spectra32 = self.spectra.astype(np.float32)
+        self.anomaly_ids = np.asarray(sorted(world.anomaly_ids()), dtype=np.int64)
 
     def surface(self, points: FloatArray, ids: IntArray, normals: FloatArray) -> _Surface:
         hit = ids != MISS_ID
@@ -135,18 +142,33 @@ class _SceneShader:
         cos = np.clip((nrm * to_lamp).sum(axis=1) / dist, 0.0, 1.0)
         shading = cos * (self.lamp_ref_dist / dist) ** 2
         shading[~hit] = 0.0
-        return _Surface(ids, points, classes, texture, shading)
+        rows = np.where(classes == 1, self.mat_row, np.where(classes == 0, self.table_row, safe))
+        return _Surface(ids, points, classes, texture, shading, rows)
 
     def reflectance_of(self, s: _Surface) -> FloatArray:
         """(N, B) reflectance of each hit (object spectrum or table/mat)."""
-        safe = np.where(s.ids == MISS_ID, TABLE_ID, s.ids)
-        r = self.reflectance[safe]
-        r[s.classes == 1] = self.mat_reflectance
-        r[s.classes == 0] = self.table_reflectance
+        r: FloatArray = self.spectra[s.rows]
         return r
 
     def anomaly_mask(self, ids: IntArray) -> npt.NDArray[np.bool_]:
-        return np.isin(ids, list(self.world.anomaly_ids()))
+        return np.isin(ids, self.anomaly_ids)
+
+
+# One shader per world state: building it reads every body's pose from Bullet (~1 ms), which
+# per pushbroom line would cost as much as the line's rays.
+_SHADERS: weakref.WeakKeyDictionary[PileWorld, tuple[int, _SceneShader]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _shader_for(world: PileWorld) -> _SceneShader:
+    """The world's shader, rebuilt only when its physics state may have changed."""
+    cached = _SHADERS.get(world)
+    if cached is not None and cached[0] == world.revision:
+        return cached[1]
+    shader = _SceneShader(world)
+    _SHADERS[world] = (world.revision, shader)
+    return shader
 
 
 @dataclass
@@ -203,7 +225,7 @@ def render_tof(
     rays = intrinsics.pixel_rays().reshape(-1, 3) @ pose[:3, :3].T
     origins = np.broadcast_to(pose[:3, 3], rays.shape)
     points, ids, normals = world.ray_cast(origins, rays)
-    shader = _SceneShader(world)
+    shader = _shader_for(world)
     s = shader.surface(points, ids, normals)
     lamp = lamp_spectrum(warm_fraction)
     safe = np.where(ids == MISS_ID, TABLE_ID, ids)
@@ -379,11 +401,55 @@ class PushbroomSensor:
         if warm_fraction < 0:
             signal = np.zeros(reflectance.shape, dtype=np.float32)
         else:
-            spec = (lamp_spectrum(warm_fraction) * self.throughput * self.scale).astype(np.float32)
             gain = (brightness * self.column_gain[None, :]).astype(np.float32)
             signal = reflectance.astype(np.float32)
-            signal *= spec
+            signal *= self._band_scale(warm_fraction)
             signal *= gain[..., None]
+        return self._read_out(signal, rng)
+
+    def dark_lines(self, n: int, rng: np.random.Generator) -> npt.NDArray[np.uint16]:
+        """``n`` dark lines (lamp off / shutter closed), (n, W, B) uint16."""
+        w, b = self.intrinsics.width, self.intrinsics.bands
+        return self._read_out(np.zeros((n, w, b), dtype=np.float32), rng)
+
+    def _band_scale(self, warm_fraction: float) -> npt.NDArray[np.float32]:
+        """(B,) counts per unit reflectance and brightness: lamp x throughput x scale."""
+        spec = lamp_spectrum(warm_fraction) * self.throughput * self.scale
+        return spec.astype(np.float32)
+
+    def _expose_rows(
+        self,
+        spectra: npt.NDArray[np.float32],
+        rows: IntArray,
+        brightness: FloatArray,
+        warm_fraction: float,
+        rng: np.random.Generator,
+    ) -> npt.NDArray[np.uint16]:
+        """:meth:`expose` of pixels whose reflectance is row ``rows`` of ``spectra``.
+
+        The same counts, bit for bit, as ``expose(spectra[rows], ...)``: the lamp spectrum
+        multiplies the few distinct spectra once instead of every pixel, and no float64
+        (L, W, B) reflectance is ever built.
+
+        Args:
+            spectra: (R, B) float32 reflectances.
+            rows: (L, W) row of each pixel.
+            brightness: (L, W) texture x shading.
+            warm_fraction: lamp warm-up state; a negative value means lamp off.
+            rng: noise generator.
+        """
+        if warm_fraction < 0:
+            signal = np.zeros((*rows.shape, spectra.shape[1]), dtype=np.float32)
+        else:
+            gain = (brightness * self.column_gain[None, :]).astype(np.float32)
+            signal = (spectra * self._band_scale(warm_fraction))[rows]
+            signal *= gain[..., None]
+        return self._read_out(signal, rng)
+
+    def _read_out(
+        self, signal: npt.NDArray[np.float32], rng: np.random.Generator
+    ) -> npt.NDArray[np.uint16]:
+        """Counts of a noiseless (L, W, B) float32 signal: shot and read noise, dark, 12 bits."""
         # In-place float32 arithmetic: this is the hot loop of a scan.
         noise = signal * np.float32(1.0 / self.electrons_per_count)
         noise += np.float32(self.read_noise**2)
@@ -395,10 +461,31 @@ class PushbroomSensor:
         np.clip(signal, 0, MAX_COUNT, out=signal)
         return signal.astype(np.uint16)
 
-    def dark_lines(self, n: int, rng: np.random.Generator) -> npt.NDArray[np.uint16]:
-        """``n`` dark lines (lamp off / shutter closed), (n, W, B) uint16."""
-        w, b = self.intrinsics.width, self.intrinsics.bands
-        return self.expose(np.zeros((n, w, b)), np.zeros((n, w)), -1.0, rng)
+    def _fast_exposure(self) -> bool:
+        """Whether :meth:`_expose_rows` may stand in for :meth:`expose` (not overridden)."""
+        return type(self).expose is PushbroomSensor.expose
+
+
+def _expose_surface(
+    sensor: PushbroomSensor,
+    shader: _SceneShader,
+    s: _Surface,
+    shape: tuple[int, int],
+    warm_fraction: float,
+    rng: np.random.Generator,
+) -> npt.NDArray[np.uint16]:
+    """Counts of shaded hits laid out as ``shape`` = (lines, width).
+
+    The hits are ``lines x width`` pixels in line order, or one line repeated ``lines`` times.
+    """
+    w = shape[1]
+    bright = np.broadcast_to((s.texture * s.shading).reshape(-1, w), shape)
+    if sensor._fast_exposure():
+        rows = np.broadcast_to(s.rows.reshape(-1, w), shape)
+        return sensor._expose_rows(shader.spectra32, rows, bright, warm_fraction, rng)
+    refl = shader.reflectance_of(s).reshape(-1, w, shader.spectra.shape[1])
+    refl = np.broadcast_to(refl, (*shape, shader.spectra.shape[1]))
+    return sensor.expose(np.asarray(refl), np.asarray(bright), warm_fraction, rng)
 
 
 def _cast_lines(
@@ -440,7 +527,7 @@ def render_pass(
     sensor = PushbroomSensor() if sensor is None else sensor
     rng = np.random.default_rng(world.seed + 2) if rng is None else rng
     tof_pose = look_down_pose(DEFAULT_TOF_POSITION) if world_T_tof is None else world_T_tof
-    shader = _SceneShader(world)
+    shader = _shader_for(world)
     poses = plan.line_poses()
     w = sensor.intrinsics.width
     for start in range(0, plan.n_lines, block_lines):
@@ -448,8 +535,7 @@ def render_pass(
         n = len(block)
         points, ids, normals = _cast_lines(world, sensor.intrinsics, block)
         s = shader.surface(points, ids, normals)
-        refl = shader.reflectance_of(s).reshape(n, w, -1)
-        counts = sensor.expose(refl, (s.texture * s.shading).reshape(n, w), warm_fraction, rng)
+        counts = _expose_surface(sensor, shader, s, (n, w), warm_fraction, rng)
         cam = (points - tof_pose[:3, 3]) @ tof_pose[:3, :3]
         uv = tof_intrinsics.project(cam).astype(np.float32).reshape(n, w, 2)
         truth = PassTruth(
@@ -483,12 +569,11 @@ def render_line(
     """
     sensor = PushbroomSensor() if sensor is None else sensor
     rng = np.random.default_rng() if rng is None else rng
-    shader = _SceneShader(world)
+    shader = _shader_for(world)
     points, ids, normals = _cast_lines(world, sensor.intrinsics, world_T_camera[None])
     s = shader.surface(points, ids, normals)
-    refl = shader.reflectance_of(s)[None]
-    line: npt.NDArray[np.uint16] = sensor.expose(
-        refl, (s.texture * s.shading)[None], warm_fraction, rng
+    line: npt.NDArray[np.uint16] = _expose_surface(
+        sensor, shader, s, (1, len(ids)), warm_fraction, rng
     )[0]
     return line
 
@@ -520,9 +605,7 @@ def white_reference_lines(
     sensor = PushbroomSensor() if sensor is None else sensor
     rng = np.random.default_rng(world.seed + 3) if rng is None else rng
     pose = look_down_pose((x, WHITE_TILE_CENTRE[1], height))
-    shader = _SceneShader(world)
+    shader = _shader_for(world)
     points, ids, normals = _cast_lines(world, sensor.intrinsics, pose[None])
     s = shader.surface(points, ids, normals)
-    refl = np.broadcast_to(shader.reflectance_of(s), (n, len(points), len(CAMERA_WAVELENGTHS)))
-    bright = np.broadcast_to(s.texture * s.shading, (n, len(points)))
-    return sensor.expose(np.asarray(refl), np.asarray(bright), warm_fraction, rng)
+    return _expose_surface(sensor, shader, s, (n, len(points)), warm_fraction, rng)

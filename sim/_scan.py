@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,9 @@ from ._render import (
     white_reference_lines,
 )
 from ._spectra import CAMERA_WAVELENGTHS, RGB_BAND_INDICES
+
+#: Reference lines rendered per block.
+_REFERENCE_BLOCK = 25
 
 
 @dataclass
@@ -144,6 +148,25 @@ def _envi(path: Path, lines: int, description: str) -> tuple[Path, np.memmap[Any
     return path, img.open_memmap(interleave="source", writable=True)
 
 
+def _write_reference(
+    mm: np.memmap[Any, Any], render: Callable[[int], npt.NDArray[np.uint16]]
+) -> npt.NDArray[np.float64]:
+    """Fill a reference's BIL memmap block by block; return its mean counts at the RGB bands.
+
+    Returns:
+        (W, 3) mean over the lines of the bands nearest 707, 537 and 477 nm.
+    """
+    total = np.zeros((mm.shape[2], len(RGB_BAND_INDICES)), dtype=np.int64)
+    for start in range(0, len(mm), _REFERENCE_BLOCK):
+        lines = render(min(_REFERENCE_BLOCK, len(mm) - start))
+        mm[start : start + len(lines)] = lines.transpose(0, 2, 1)
+        # Integer sums are exact, so the mean equals a mean over all lines at once.
+        total += lines[:, :, list(RGB_BAND_INDICES)].sum(axis=0, dtype=np.int64)
+    mm.flush()
+    mean: npt.NDArray[np.float64] = total / len(mm)
+    return mean
+
+
 def write_scan(
     world: PileWorld | str,
     out_dir: str | Path,
@@ -213,23 +236,18 @@ def write_scan(
         seconds["tof"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
+        # References in blocks of lines, as the passes: the noise stream is the same as for
+        # one block of all the lines, and memory stays that of a block.
         dark_path, dark = _envi(out / "dark.hdr", reference_lines, "dark reference, lamp off")
-        dark_lines = sensor.dark_lines(reference_lines, rng)
-        dark[:] = dark_lines.transpose(0, 2, 1)
-        dark_rgb = dark_lines[:, :, list(RGB_BAND_INDICES)].mean(axis=0)
-        del dark_lines
-        dark.flush()
+        dark_rgb = _write_reference(dark, lambda n: sensor.dark_lines(n, rng))
         del dark
         white_path, white = _envi(
             out / "white.hdr", reference_lines, "white reference over the Spectralon tile"
         )
-        white_lines = white_reference_lines(
-            w, reference_lines, sensor, warm_fraction=warm_fraction, rng=rng
+        white_rgb = _write_reference(
+            white,
+            lambda n: white_reference_lines(w, n, sensor, warm_fraction=warm_fraction, rng=rng),
         )
-        white[:] = white_lines.transpose(0, 2, 1)
-        white_rgb = white_lines[:, :, list(RGB_BAND_INDICES)].mean(axis=0)
-        del white_lines
-        white.flush()
         del white
         seconds["references"] = time.perf_counter() - t0
 
