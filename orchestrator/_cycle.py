@@ -329,6 +329,9 @@ class CycleRunner:
             logger.exception("cycle %s failed in %s", run.run_id, self.stage)
             status, cause, end_state = "failed", _describe(exc), CycleState.FAULTED
         finally:
+            # From here on a cancel (an interrupt, an abort) waits for the backstop instead
+            # of cutting it short: the await below is the first point it could land.
+            self._finishing = True
             if monitor is not None:
                 monitor.cancel()
                 await asyncio.gather(monitor, return_exceptions=True)
@@ -435,7 +438,7 @@ class CycleRunner:
                 self._check_interlocks(scanning=scanning)
             except Interlock as exc:
                 logger.error("interlock: %s", exc)
-                if cycle is not None and self._cancel_reason is None:
+                if cycle is not None and self._cancel_reason is None and not self._finishing:
                     self._cancel_reason = ("fault", f"interlock: {exc}")
                     cycle.cancel()
                 return

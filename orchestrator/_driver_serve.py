@@ -42,6 +42,10 @@ __all__ = ["BusFollower", "serve_driver"]
 logger = logging.getLogger(__name__)
 
 
+_AT_TARGET = 1e-6
+"""Distance to a move's target (m) below which a followed rail counts as arrived."""
+
+
 def _state(sample: zenoh.Sample) -> Any:
     return json.loads(sample.payload.to_bytes())
 
@@ -99,8 +103,17 @@ class BusFollower:
 
     @property
     def moving(self) -> bool:
-        """Whether the rail was moving at its last publication."""
-        return bool(self._rail.get("moving", False))
+        """Whether the rail moves now (moving when last published, short of its target).
+
+        A publication is up to 20 ms old when it arrives, so "moving" alone would let the
+        camera start streaming on the tail of the previous move (the positioning move before a
+        sweep) and stop as soon as that move's end is published.
+        """
+        rail = self._rail
+        if not rail.get("moving"):
+            return False
+        target = rail.get("target")
+        return target is None or abs(float(target) - self.position) > _AT_TARGET
 
     def base_T_tool(self) -> npt.NDArray[np.float64]:  # noqa: N802 -- frames naming
         """The arm's last published flange pose."""

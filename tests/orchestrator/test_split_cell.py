@@ -141,6 +141,9 @@ def nodes(cell_yaml, workdir) -> Iterator[Processes]:
 def processes(nodes) -> Iterator[Processes]:
     """The shared nodes; each test starts its own daemon, stopped after it."""
     yield nodes
+    for kind in KINDS:  # a test that killed a node and failed before restarting it
+        if kind not in nodes.procs:
+            nodes.node(kind)
     if "daemon" in nodes.procs:
         proc = nodes.procs.pop("daemon")
         proc.send_signal(signal.SIGTERM)
@@ -180,6 +183,8 @@ async def wait_for_state(client: DaemonClient, states: set[str], within: float) 
         status = await client.call("status")
         if status["state"] in states and not (status["state"] == "IDLE" and status["elapsed_s"]):
             return status
+        if status["state"] == "FAULTED":
+            raise AssertionError(f"the cycle faulted: {status['last_error']}")
         if time.monotonic() > deadline:
             raise TimeoutError(f"state {status['state']}, wanted {states}")
         await asyncio.sleep(0.05)
