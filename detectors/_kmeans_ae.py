@@ -5,16 +5,21 @@ Stage one pre-labels the scene without supervision (MNF, k-means, superpixel vot
 reconstruction error (`_autoencoder`). With `training="all"` stage one is skipped and the
 autoencoder sees every valid pixel: the ablation of section 8.4.
 
+Latent width (a departure from the paper's fixed 20): by default the autoencoder gets as
+many latent units as the scene has MNF directions where signal exceeds noise, at most 20.
+A width well above the scene's spectral dimension leaves units free to learn the anomalies
+stage one lets into training, and then reconstructs them; see `latent`.
+
 Subsampling: neither k-means nor the autoencoder needs every pure pixel of a 3-megapixel
 frame. k-means is fitted on 100,000 pixels (`_prelabel`); the autoencoder trains on at most
-`max_train_pixels` pure pixels drawn uniformly, 32,768 by default. Measured on the
-paper-scale scene of benchmarks/bench_kmeans_ae.py (--subsample), AUC of ROC was 0.9510,
-0.9522, 0.9558 and 0.9598 for 4,096, 16,384, 32,768 and 131,072 training pixels (training
-0.4, 1.1, 2.1 and 6.7 s). On the registered scenes of the simulated cell, though, a larger
-sample carries more of the anomalies stage one missed into training: lemons-bags seed 0
-scored 0.9926 at 32,768 and 0.9787 at 131,072 (benchmarks/bench_cell_detection.py). 32,768
-is where the paper-scale gain has mostly flattened and the cell is not yet hurt. Every valid
-pixel is still scored.
+`max_train_pixels` pure pixels drawn uniformly, 32,768 by default. Measured with the
+paper's 20 latent units on the paper-scale scene of benchmarks/bench_kmeans_ae.py
+(--subsample), AUC of ROC was 0.9510, 0.9522, 0.9558 and 0.9598 for 4,096, 16,384, 32,768
+and 131,072 training pixels (training 0.4, 1.1, 2.1 and 6.7 s). On the registered scenes of
+the simulated cell, though, a larger sample carried more of the anomalies stage one missed
+into training: lemons-bags seed 0 scored 0.9926 at 32,768 and 0.9787 at 131,072
+(benchmarks/bench_cell_detection.py). 32,768 is where the paper-scale gain has mostly
+flattened and the cell is not yet hurt. Every valid pixel is still scored.
 """
 
 from __future__ import annotations
@@ -28,13 +33,15 @@ import numpy.typing as npt
 
 from ._autoencoder import AutoencoderModel, TrainingReport, load_model, train_autoencoder
 from ._base import BaseDetector
-from ._prelabel import PAPER_PURITY_WEIGHT, fit_mnf, kmeans_prelabels, pure_superpixels
+from ._prelabel import MNF, PAPER_PURITY_WEIGHT, fit_mnf, kmeans_prelabels, pure_superpixels
 from ._regions import colour_image, superpixels
 from ._scene import Scene, SceneError
 
 __all__ = ["KMeansAutoencoderDetector"]
 
 Training = Literal["pure", "all"]
+#: The paper's latent width, and the most the data-chosen width ("auto") may take.
+PAPER_LATENT = 20
 _MIN_PURE_PIXELS = 64
 _SCORE_ROWS = 256  # rows of the cube scored at once: bounds the float32 working copy
 
@@ -52,11 +59,19 @@ class KMeansAutoencoderDetector(BaseDetector):
             anomaly class inside superpixels the vote kept (the paper's vote keeps or drops
             whole superpixels; False, the default, is the paper's rule). On the simulated cell
             the few anomaly pixels the vote lets through can be enough for the autoencoder to
-            learn them (leaves seed 1: AUC 0.777 with the paper's rule, 0.993 with the
-            exclusion), but on the remote-sensing benchmark the smallest cluster is a land
-            cover, not anomalies, and excluding it lowers the mean AUC from 0.949 to 0.943.
+            learn them (leaves seed 1 at 20 latent units: AUC 0.777 with the paper's rule,
+            0.993 with the exclusion), but on the remote-sensing benchmark the smallest
+            cluster is a land cover, not anomalies, and excluding it lowers the mean AUC from
+            0.949 to 0.943. The data-chosen `latent` deals with those pixels instead.
         training: "pure" (the two-stage method) or "all" (section 8.4's ablation).
-        latent: autoencoder latent units (paper: 20).
+        latent: autoencoder latent units, or "auto" (the default): as many as the scene has
+            MNF directions where signal exceeds noise (`MNF.signal_dimension`), at most the
+            paper's 20. The paper's 20 suits its real scenes, which show dozens of such
+            directions (the public benchmark scenes: 14 to 55, one 3); a simulated cell scene
+            shows 3 to 9, and 20 units then leave spare capacity that learns whatever
+            anomalies stage one let into training (leaves seed 1: AUC 0.777 at 20, 0.996 at
+            the 4 "auto" picks; blocks seed 1, with most anomalies in training: 0.911 and
+            0.997 at 9). The chosen width is `latent_`.
         hidden: units of a hidden layer on each side of the latent one; 0 (the default) for
             the plain B -> latent -> B network, which generalises less to unseen spectra.
         max_epochs: training epochs at most (paper: 20).
@@ -79,7 +94,7 @@ class KMeansAutoencoderDetector(BaseDetector):
         purity_weight: float = PAPER_PURITY_WEIGHT,
         exclude_anomaly_pixels: bool = False,
         training: Training = "pure",
-        latent: int = 20,
+        latent: int | Literal["auto"] = "auto",
         hidden: int = 0,
         max_epochs: int = 20,
         patience: int = 5,
@@ -107,6 +122,7 @@ class KMeansAutoencoderDetector(BaseDetector):
         self._check_params()
         self.stages_: dict[str, npt.NDArray[Any]] = {}
         self.timings_: dict[str, float] = {}
+        self.mnf_: MNF | None = None
         model_path = Path(self.model) if self.model else None
         if self.training == "pure":
             training_mask = self._stage_one(scene)
@@ -120,12 +136,14 @@ class KMeansAutoencoderDetector(BaseDetector):
                     f"{scene.name!r} has {scene.shape[2]}"
                 )
             self.training_report_: TrainingReport | None = None
+            self.latent_ = int(self.model_.config["latent"])
             return self
+        self.latent_ = self._latent_width(scene)
         started = time.perf_counter()
         spectra = self._training_sample(scene, training_mask)
         self.model_, self.training_report_ = train_autoencoder(
             spectra,
-            latent=self.latent,
+            latent=self.latent_,
             hidden=self.hidden,
             max_epochs=self.max_epochs,
             patience=self.patience,
@@ -189,6 +207,17 @@ class KMeansAutoencoderDetector(BaseDetector):
             )
         return pure
 
+    def _latent_width(self, scene: Scene) -> int:
+        if self.latent != "auto":
+            return int(self.latent)
+        mnf = self.mnf_
+        if mnf is None:  # the ablation skips stage one, but the width still follows the data
+            clock = time.perf_counter()
+            mnf = fit_mnf(scene, self.n_components, random_state=self.random_state)
+            self.timings_["mnf"] = time.perf_counter() - clock
+            self.mnf_ = mnf
+        return int(np.clip(mnf.signal_dimension(), 1, PAPER_LATENT))
+
     def _training_sample(
         self, scene: Scene, mask: npt.NDArray[np.bool_]
     ) -> npt.NDArray[np.float32]:
@@ -202,9 +231,15 @@ class KMeansAutoencoderDetector(BaseDetector):
     def _check_params(self) -> None:
         if self.training not in ("pure", "all"):
             raise ValueError(f"training must be 'pure' or 'all', got {self.training!r}")
-        for name in ("n_components", "latent", "max_epochs", "patience", "max_train_pixels"):
+        if self.latent != "auto" and not (
+            isinstance(self.latent, int | np.integer) and not isinstance(self.latent, bool)
+        ):
+            raise ValueError(f"latent must be a positive integer or 'auto', got {self.latent!r}")
+        for name in ("n_components", "max_epochs", "patience", "max_train_pixels"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.latent != "auto" and self.latent < 1:
+            raise ValueError(f"latent must be positive, got {self.latent}")
         if self.n_clusters < 2:
             raise ValueError(f"n_clusters must be at least 2, got {self.n_clusters}")
         if not 0.0 < self.purity_weight <= 1.0:

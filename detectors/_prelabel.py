@@ -17,10 +17,21 @@ import numpy.typing as npt
 from ._rx import pixel_statistics
 from ._scene import Scene, SceneError
 
-__all__ = ["MNF", "PreLabels", "fit_mnf", "kmeans_prelabels", "pure_superpixels"]
+__all__ = [
+    "MNF",
+    "PAPER_PURITY_WEIGHT",
+    "SIGNAL_EIGENVALUE",
+    "PreLabels",
+    "fit_mnf",
+    "kmeans_prelabels",
+    "pure_superpixels",
+]
 
 #: The paper's weighting of non-anomalous pixels in the superpixel vote.
 PAPER_PURITY_WEIGHT = 0.80
+#: MNF eigenvalue above which a direction counts as signal: its variance is more than twice
+#: its noise variance, i.e. signal exceeds noise.
+SIGNAL_EIGENVALUE = 2.0
 # Pixel pairs used for the noise covariance: differences of neighbours are estimated well from
 # a few hundred thousand pairs, and the noise statistics are what set the MNF basis.
 _NOISE_PAIRS = 200_000
@@ -38,12 +49,25 @@ class MNF:
     Attributes:
         mean: (B,) mean spectrum.
         components: (B, K) projection; columns ordered by decreasing signal-to-noise.
-        snr: (K,) the generalised eigenvalues (signal over noise variance) of the columns.
+        snr: (K,) the generalised eigenvalues of the columns: a direction's variance over
+            the part of it that is noise, so 1 where a direction holds only noise.
+        eigenvalues: (B,) every generalised eigenvalue, in decreasing order (`snr` is the
+            first K of them).
     """
 
     mean: npt.NDArray[np.float64]
     components: npt.NDArray[np.float64]
     snr: npt.NDArray[np.float64]
+    eigenvalues: npt.NDArray[np.float64]
+
+    def signal_dimension(self, threshold: float = SIGNAL_EIGENVALUE) -> int:
+        """How many MNF directions hold more signal than noise (eigenvalue > `threshold`).
+
+        An eigenvalue is (signal + noise) / noise variance along its direction, so the
+        default 2 counts the directions where the scene varies more than its noise does:
+        the number of independent spectral effects (materials, shading) the scene shows.
+        """
+        return int(np.count_nonzero(self.eigenvalues > threshold))
 
     def transform(self, scene: Scene) -> npt.NDArray[np.float32]:
         """(H, W, K) float32 MNF components of every pixel, NaN outside valid."""
@@ -102,8 +126,9 @@ def fit_mnf(scene: Scene, n_components: int, *, random_state: int = 0) -> MNF:
     # synthetic data, clipped bands).
     ridge = 1e-9 * float(np.trace(noise)) / bands + 1e-30
     values, vectors = scipy.linalg.eigh(signal, noise + ridge * np.eye(bands))
-    order = np.argsort(values)[::-1][:n_components]
-    return MNF(mean=mean, components=vectors[:, order], snr=values[order])
+    order = np.argsort(values)[::-1]
+    keep = order[:n_components]
+    return MNF(mean=mean, components=vectors[:, keep], snr=values[keep], eigenvalues=values[order])
 
 
 def kmeans_prelabels(

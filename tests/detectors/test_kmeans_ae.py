@@ -3,8 +3,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clutterscope.detectors import KMeansAutoencoderDetector, SceneError, detection_metrics
+from clutterscope.detectors import KMeansAutoencoderDetector, Scene, SceneError, detection_metrics
+from clutterscope.detectors._kmeans_ae import PAPER_LATENT
+from clutterscope.detectors._prelabel import fit_mnf
 from clutterscope.detectors.testing import check_detector, make_planted_scene
+
+
+def regions_scene(n_materials: int, *, bands: int = 48, size: int = 96, seed: int = 0) -> Scene:
+    """Blocks of `n_materials` random spectra plus noise: n_materials - 1 signal directions."""
+    rng = np.random.default_rng(seed)
+    spectra = rng.uniform(0.1, 0.9, size=(n_materials, bands))
+    blocks = rng.integers(n_materials, size=(size // 8, size // 8)).repeat(8, 0).repeat(8, 1)
+    cube = spectra[blocks] + rng.normal(0.0, 0.01, size=(size, size, bands))
+    return Scene(
+        cube=cube.astype(np.float32),
+        wavelengths=np.linspace(400.0, 1000.0, bands),
+        valid=np.ones((size, size), dtype=bool),
+        name=f"regions-{n_materials}",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -70,9 +86,70 @@ def test_a_file_that_is_not_a_model_is_refused(planted, tmp_path):
         KMeansAutoencoderDetector(model=str(path)).fit(scene)
 
 
+@pytest.mark.parametrize("n_materials", [1, 2, 3, 5])
+def test_mnf_signal_dimension_counts_the_directions_materials_span(n_materials):
+    mnf = fit_mnf(regions_scene(n_materials), 10)
+    assert mnf.signal_dimension() == n_materials - 1
+    assert mnf.eigenvalues.shape == (48,)
+    np.testing.assert_array_equal(mnf.snr, mnf.eigenvalues[:10])
+
+
+def test_auto_latent_is_the_signal_dimension(planted):
+    scene, _ = planted
+    detector = KMeansAutoencoderDetector().fit(scene)
+    assert detector.latent_ == detector.mnf_.signal_dimension() == 2  # the mixture, the plastic
+    assert detector.model_.config["latent"] == 2
+
+
+def test_auto_latent_is_at_most_the_papers_and_at_least_one():
+    many = KMeansAutoencoderDetector(training="all", max_epochs=1).fit(regions_scene(40))
+    assert many.mnf_.signal_dimension() > PAPER_LATENT
+    assert many.latent_ == PAPER_LATENT
+    flat = KMeansAutoencoderDetector(training="all", max_epochs=1).fit(regions_scene(1))
+    assert flat.latent_ == 1
+
+
+def test_a_given_latent_is_used_as_given(planted):
+    detector = KMeansAutoencoderDetector(latent=7, max_epochs=1).fit(planted[0])
+    assert detector.latent_ == 7 and detector.model_.config["latent"] == 7
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_auto_latent_does_not_learn_anomalies_that_reach_training(seed):
+    # The ablation trains on every pixel, so all of the anomalies (8 % of the scene) are in
+    # the training set, as stage one lets some through on the simulated cell.
+    scene, truth = make_planted_scene(n_anomalies=8, anomaly_size=4, seed=seed)
+    detector = KMeansAutoencoderDetector(training="all").fit(scene)
+    assert detector.latent_ == 2
+    assert detection_metrics(detector.score(scene), truth).auc_roc >= 0.95
+
+
+def test_spare_latent_units_learn_anomalies_that_reach_training():
+    # Why the width follows the data: 20 units for a scene of 2 directions reconstruct the
+    # anomalies too (the leaves and blocks cell failures were this).
+    scene, truth = make_planted_scene(n_anomalies=8, anomaly_size=4)
+    scores = KMeansAutoencoderDetector(training="all", latent=PAPER_LATENT).fit(scene).score(scene)
+    assert detection_metrics(scores, truth).auc_roc < 0.8
+
+
+def test_a_loaded_model_reports_its_latent(planted, tmp_path):
+    scene, _ = planted
+    path = tmp_path / "model.pt"
+    KMeansAutoencoderDetector(model=str(path), latent=5, max_epochs=1).fit(scene)
+    assert KMeansAutoencoderDetector(model=str(path)).fit(scene).latent_ == 5
+
+
 @pytest.mark.parametrize(
     "bad",
-    [{"training": "some"}, {"purity_weight": 0.0}, {"n_clusters": 1}, {"latent": 0}],
+    [
+        {"training": "some"},
+        {"purity_weight": 0.0},
+        {"n_clusters": 1},
+        {"latent": 0},
+        {"latent": "some"},
+        {"latent": 2.5},
+        {"latent": True},
+    ],
 )
 def test_kmeans_ae_rejects_bad_parameters(planted, bad):
     with pytest.raises(ValueError):
