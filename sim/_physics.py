@@ -307,7 +307,9 @@ class PileWorld:
             freq,
         )
 
-    def _spawn(self, group: _Group, position: FloatArray, object_id: int) -> SimObject:
+    def _spawn(
+        self, group: _Group, position: FloatArray, object_id: int, is_anomaly: bool
+    ) -> SimObject:
         c = self.client
         rng = self._rng
         s = tuple(float(a) * (1.0 + group.size_jitter * rng.uniform(-1.0, 1.0)) for a in group.size)
@@ -352,7 +354,9 @@ class PileWorld:
             object_id,
             body,
             material.name,
-            material.kind == "anomaly",
+            # The scenario says what is foreign here, not the material: a lime is fruit, but
+            # in lemons-fakes it is one of the "Fake Lemons/Limes" (paper Table 1).
+            is_anomaly,
             group.shape,
             size,
             material.object_reflectance(rng),
@@ -387,7 +391,7 @@ class PileWorld:
             extent = max(group.size) * (1.0 + group.size_jitter)
             z += extent
             self.objects.append(
-                self._spawn(group, np.array([xy[0], xy[1], z]), FIRST_OBJECT_ID + k)
+                self._spawn(group, np.array([xy[0], xy[1], z]), FIRST_OBJECT_ID + k, is_anomaly)
             )
             z += extent + 0.004
 
