@@ -182,10 +182,23 @@ class DriverProxy:
     def _on_enter(self) -> None:
         """Subclass hook: declare data subscriptions before the node is awaited."""
 
+    def _update_state(self, state: Any) -> None:
+        """Take `state` unless it is older than the one held.
+
+        States come both as publications and inside job events, on different keys, so a
+        periodic publication taken before a move ended can arrive after the move's completion
+        event; the node's timestamp orders them.
+        """
+        if not isinstance(state, dict):
+            return
+        held = self._state.get("time")
+        if held is not None and float(state.get("time", 0.0)) < float(held):
+            return
+        self._state = state
+
     async def _follow_state(self, sub: Subscription[Any]) -> None:
         async for state in sub:
-            if isinstance(state, dict):
-                self._state = state
+            self._update_state(state)
 
     async def _follow_events(self, sub: Subscription[Any]) -> None:
         async for event in sub:
@@ -193,8 +206,7 @@ class DriverProxy:
                 continue
             if str(event.get("event", "")).endswith(".started"):
                 continue
-            if isinstance(event.get("state"), dict):
-                self._state = event["state"]
+            self._update_state(event.get("state"))
             job = event["job"]
             waiter = self._waiters.pop(job, None)
             if waiter is not None and not waiter.done():
