@@ -3,14 +3,22 @@
 For each target, straight pushes of `push_length` radiate from its polygon centroid every
 2 pi / `n_directions` (pi / 12 by default). Each is scored by the clutter volume it crosses: the
 height above the table plane, sampled per pixel along the path and across the gripper's width,
-integrated with a double trapezoidal rule (`numpy.trapezoid`). The least-volume push is kept;
-its start slides back along the same line, away from the push direction, until the gripper's
-footprint is in open space. Both ends are back-projected to the world through the scene's
-intrinsics, depth and pose, and the tip is planned there at `clearance` above the table:
-approach (joint space, rail included) to `approach_offset` above the start, straight descent,
-straight push, retract and return (joint space) to where the arm and rail started. A push the
-arm cannot reach, or that fails the safety check, is refused with a status; nothing is
-approximated.
+integrated with a double trapezoidal rule (`numpy.trapezoid`). The least-volume push is the
+paper's choice; its start slides back along the same line, away from the push direction, until
+the gripper's footprint is in open space. Both ends are where their pixels' rays meet the push
+plane, `clearance` above the table, and the tip is planned there: approach (joint space, rail
+included) to `approach_offset` above the start, straight descent, straight push, retract and
+return (joint space) to where the arm and rail started.
+
+Two departures from the paper, both measured on the simulated cell (issue 8): a push whose end
+is still in clutter carries on along its ray, up to `max_push_length` from the centroid, to
+the first open footprint, so the target leaves the clutter instead of stopping in it (back to
+`push_length` when that end is out of reach); and when the least-volume push cannot run (no
+open space behind the target, out of the arm's reach, unsafe), the next least-volume direction
+is planned instead of refusing the target; on the simulated cell most refusals were of that
+kind (`PushPlan.alternatives_refused` counts the directions passed over). A target none of
+whose directions can run is refused with the least-volume push's status and reasons; nothing
+is approximated.
 
 Pixel directions are image angles: atan2(dv, du) with u along the image columns and v down
 the rows.
@@ -73,6 +81,8 @@ class PushPlan:
         end_world: World tip position at the push end, m, or None.
         rail_position: Rail position during the push, m (NaN if none).
         trajectory: The sampled trajectory when planned, else None.
+        alternatives_refused: Better-ranked directions that were refused before this one
+            (0 when the paper's least-volume push itself is planned).
     """
 
     label: int
@@ -89,11 +99,24 @@ class PushPlan:
     end_world: FloatArray | None = None
     rail_position: float = math.nan
     trajectory: Trajectory | None = None
+    alternatives_refused: int = 0
 
     @property
     def ok(self) -> bool:
         """Whether the plan may be executed."""
         return self.status is PlanStatus.OK
+
+
+@dataclass(frozen=True, eq=False)
+class _Candidate:
+    """One candidate push of a target: direction, volumes and its ends in pixels."""
+
+    direction: float
+    ray_volume: float
+    start_px: FloatArray | None
+    end_px: FloatArray
+    short_end_px: FloatArray
+    """The end `push_length` from the centroid (`end_px` may lie beyond it)."""
 
 
 def height_map(scene: Scene, table_height: float) -> FloatArray:
@@ -159,13 +182,13 @@ def swept_volumes(
     return np.where(inside, volumes, np.inf)
 
 
-def _metres_per_pixel(scene: Scene, table_height: float, px: tuple[float, float]) -> FloatArray:
-    """Ground sampling (metres per pixel along u and along v) on the table plane at `px`."""
+def _metres_per_pixel(scene: Scene, plane_height: float, px: tuple[float, float]) -> FloatArray:
+    """Sampling (metres per pixel along u and along v) on the plane at `plane_height` at `px`."""
     assert scene.intrinsics is not None and scene.pose is not None
     k = scene.intrinsics
     ray = np.array([(px[0] - k.cx) / k.fx, (px[1] - k.cy) / k.fy, 1.0])
     world_ray = scene.pose[:3, :3] @ ray
-    table_depth = (table_height - scene.pose[2, 3]) / world_ray[2]
+    table_depth = (plane_height - scene.pose[2, 3]) / world_ray[2]
     return np.array([abs(table_depth) / k.fx, abs(table_depth) / k.fy])
 
 
@@ -184,6 +207,10 @@ class RadialPushPlanner:
         footprint_radius: Radius of the gripper's footprint that must be in open space, m.
         open_space_depth_margin: Height above the table below which a pixel is open space, m.
         max_start_distance: Farthest the start may slide back from the centroid, m.
+        max_push_length: With a value, the push's end slides on along the ray beyond
+            `push_length`, up to this far from the centroid, until the gripper's footprint
+            there is in open space, so the push carries the target out of the clutter; None
+            keeps every push `push_length` long.
     """
 
     name = "radial-push"
@@ -201,6 +228,7 @@ class RadialPushPlanner:
         footprint_radius: float = 0.015,
         open_space_depth_margin: float = 0.005,
         max_start_distance: float = 0.20,
+        max_push_length: float | None = 0.20,
     ) -> None:
         self.n_directions = n_directions
         self.push_length = push_length
@@ -212,6 +240,7 @@ class RadialPushPlanner:
         self.footprint_radius = footprint_radius
         self.open_space_depth_margin = open_space_depth_margin
         self.max_start_distance = max_start_distance
+        self.max_push_length = max_push_length
 
     def envelope(self, cell: CellModel) -> SafetyEnvelope:
         """The safety envelope this planner's plans are checked against."""
@@ -242,6 +271,8 @@ class RadialPushPlanner:
         """
         if self.n_directions < 1 or self.push_length <= 0.0 or self.gripper_width <= 0.0:
             raise ValueError("n_directions, push_length and gripper_width must be positive")
+        if self.max_push_length is not None and self.max_push_length < self.push_length:
+            raise ValueError("max_push_length must be at least push_length")
         heights = height_map(scene, cell.table_height)
         if scores is not None and np.shape(scores)[:2] != heights.shape:
             raise ValueError(f"scores {np.shape(scores)} do not match depth {heights.shape}")
@@ -250,11 +281,13 @@ class RadialPushPlanner:
     def _plan_target(
         self, scene: Scene, heights: FloatArray, target: Target, cell: CellModel
     ) -> PushPlan:
+        """The best-ranked candidate push that can be executed, or the best one's refusal."""
         centroid = (float(target.centroid[0]), float(target.centroid[1]))
         directions = np.arange(self.n_directions, dtype=np.float64) * (
             2.0 * math.pi / self.n_directions
         )
-        gsd = _metres_per_pixel(scene, cell.table_height, centroid)
+        # Sampling on the plane the tip pushes in, where lengths and the footprint count.
+        gsd = _metres_per_pixel(scene, cell.table_height + self.clearance, centroid)
         # Metres per pixel along each direction and across it.
         along_m = np.hypot(np.cos(directions) * gsd[0], np.sin(directions) * gsd[1])
         across_m = np.hypot(np.sin(directions) * gsd[0], np.cos(directions) * gsd[1])
@@ -267,7 +300,6 @@ class RadialPushPlanner:
             self.push_length,
             self.gripper_width,
         )
-
         base = PushPlan(
             target.label,
             PlanStatus.OUT_OF_IMAGE,
@@ -280,26 +312,84 @@ class RadialPushPlanner:
         )
         if not np.isfinite(volumes).any():
             return base
-        best = int(np.argmin(volumes))
-        direction = float(directions[best])
+        # The paper's choice is the least-volume ray; when that push cannot run (no open
+        # space to descend into, out of reach, unsafe), the next least-volume one is tried,
+        # rather than giving the target up. Each candidate's ends are found only when it is
+        # tried: the first usually runs.
+        order = sorted(np.flatnonzero(np.isfinite(volumes)), key=lambda i: (volumes[i], i))
+        first: PushPlan | None = None
+        refused = 0
+        for i in order:
+            candidate = self._candidate(
+                heights,
+                centroid,
+                float(directions[i]),
+                float(along_m[i]),
+                float(volumes[i]),
+                gsd,
+            )
+            plan = self._plan_candidate(scene, cell, base, candidate)
+            if (
+                not plan.ok
+                and candidate.start_px is not None
+                and candidate.end_px is not candidate.short_end_px
+            ):
+                # A push carried on to open space may end beyond the arm's reach; the
+                # `push_length` one may not.
+                short = replace(candidate, end_px=candidate.short_end_px)
+                plan = self._plan_candidate(scene, cell, base, short)
+            if plan.ok:
+                return replace(plan, alternatives_refused=refused)
+            refused += 1
+            first = first or plan
+        # Nothing can run: report why the paper's own choice, the least-volume ray, cannot.
+        assert first is not None
+        if refused > 1:
+            more = f"{refused - 1} other direction(s) were refused as well"
+            first = replace(first, reasons=(*first.reasons, more))
+        return replace(first, alternatives_refused=refused)
+
+    def _candidate(
+        self,
+        heights: FloatArray,
+        centroid: tuple[float, float],
+        direction: float,
+        along_m: float,
+        ray_volume: float,
+        gsd: FloatArray,
+    ) -> _Candidate:
+        """One direction's push: its open-space start and its end."""
         unit = np.array([math.cos(direction), math.sin(direction)])
-        end_px = np.asarray(centroid) + unit * self.push_length / along_m[best]
-        start_px = self._open_start(heights, centroid, unit, float(along_m[best]), gsd)
-        base = replace(base, direction=direction, volume=float(volumes[best]))
-        if start_px is None:
+        origin = np.asarray(centroid, dtype=float)
+        short_end_px = origin + unit * self.push_length / along_m
+        end_px = short_end_px
+        if self.max_push_length is not None:
+            end_px = self._open_end(heights, origin, unit, along_m, gsd)
+        start_px = self._open_start(heights, centroid, unit, along_m, gsd)
+        return _Candidate(direction, ray_volume, start_px, end_px, short_end_px)
+
+    def _plan_candidate(
+        self, scene: Scene, cell: CellModel, base: PushPlan, candidate: _Candidate
+    ) -> PushPlan:
+        """Plan one candidate push; refused with a status and reasons if it cannot run."""
+        direction = candidate.direction
+        base = replace(base, direction=direction, volume=candidate.ray_volume)
+        if candidate.start_px is None:
             reason = (
                 f"no open space within {self.max_start_distance:.3f} m behind the target "
                 f"along {math.degrees(direction):.0f} deg"
             )
             return replace(base, status=PlanStatus.NO_OPEN_SPACE, reasons=(reason,))
+        start_px, end_px = candidate.start_px, candidate.end_px
         base = replace(base, start_px=_pair(start_px), end_px=_pair(end_px))
-        start_w = _back_project(scene, start_px)
-        end_w = _back_project(scene, end_px)
-        if start_w is None or end_w is None:
-            return replace(base, reasons=("no valid depth at the push's start or end pixel",))
+        # The tip runs at the push height, so each end is where its pixel's ray meets that
+        # plane; the surface point the pixel sees (on top of clutter) lies nearer the camera's
+        # axis, by up to the clutter's height over the camera's.
         push_z = cell.table_height + self.clearance
-        start_w[2] = push_z
-        end_w[2] = push_z
+        start_w = _on_plane(scene, start_px, push_z)
+        end_w = _on_plane(scene, end_px, push_z)
+        if start_w is None or end_w is None:
+            return replace(base, reasons=("the push's start or end pixel sees no plane point",))
         status, reasons, rail, trajectory = self._trajectory(cell, start_w, end_w)
         plan = replace(
             base,
@@ -317,6 +407,23 @@ class RadialPushPlanner:
             return plan
         return replace(plan, status=PlanStatus.UNSAFE, reasons=verdict.reasons, trajectory=None)
 
+    def _footprint_open(
+        self, heights: FloatArray, points: FloatArray, gsd: FloatArray
+    ) -> npt.NDArray[np.bool_]:
+        """Whether the gripper's footprint centred on each (u, v) point is in open space."""
+        rows, cols = heights.shape
+        radius_px = self.footprint_radius / gsd
+        extent = int(math.ceil(float(radius_px.max())))
+        grid = np.mgrid[-extent : extent + 1, -extent : extent + 1].reshape(2, -1).T.astype(float)
+        disc = grid[((grid[:, 0] / radius_px[0]) ** 2 + (grid[:, 1] / radius_px[1]) ** 2) <= 1.0]
+        u = points[:, None, 0] + disc[None, :, 0]
+        v = points[:, None, 1] + disc[None, :, 1]
+        inside = np.all((u >= 0) & (u <= cols - 1) & (v >= 0) & (v <= rows - 1), axis=1)
+        filled = np.nan_to_num(heights, nan=np.inf)
+        h = ndimage.map_coordinates(filled, [v.ravel(), u.ravel()], order=0, mode="nearest")
+        low = np.asarray(h.reshape(u.shape).max(axis=1) < self.open_space_depth_margin)
+        return np.asarray(inside & low, dtype=bool)
+
     def _open_start(
         self,
         heights: FloatArray,
@@ -326,22 +433,34 @@ class RadialPushPlanner:
         gsd: FloatArray,
     ) -> FloatArray | None:
         """The first point behind the centroid (1 px steps) whose footprint is open space."""
-        rows, cols = heights.shape
         steps = int(math.floor(self.max_start_distance / along_m))
         back = np.asarray(centroid)[None, :] - np.arange(steps + 1)[:, None] * unit[None, :]
-        radius_px = self.footprint_radius / gsd
-        extent = int(math.ceil(float(radius_px.max())))
-        grid = np.mgrid[-extent : extent + 1, -extent : extent + 1].reshape(2, -1).T.astype(float)
-        disc = grid[((grid[:, 0] / radius_px[0]) ** 2 + (grid[:, 1] / radius_px[1]) ** 2) <= 1.0]
-        u = back[:, None, 0] + disc[None, :, 0]
-        v = back[:, None, 1] + disc[None, :, 1]
-        inside = np.all((u >= 0) & (u <= cols - 1) & (v >= 0) & (v <= rows - 1), axis=1)
-        filled = np.nan_to_num(heights, nan=np.inf)
-        h = ndimage.map_coordinates(filled, [v.ravel(), u.ravel()], order=0, mode="nearest")
-        open_space = inside & (h.reshape(u.shape).max(axis=1) < self.open_space_depth_margin)
+        open_space = self._footprint_open(heights, back, gsd)
         if not open_space.any():
             return None
         return np.asarray(back[int(np.argmax(open_space))], dtype=float)
+
+    def _open_end(
+        self,
+        heights: FloatArray,
+        origin: FloatArray,
+        unit: FloatArray,
+        along_m: float,
+        gsd: FloatArray,
+    ) -> FloatArray:
+        """The push's end: the first open footprint `push_length` to `max_push_length` ahead.
+
+        `push_length` ahead when none is open.
+        """
+        assert self.max_push_length is not None
+        first = int(math.ceil(self.push_length / along_m))
+        last = max(int(math.floor(self.max_push_length / along_m)), first)
+        ahead = origin[None, :] + np.arange(first, last + 1)[:, None] * unit[None, :]
+        open_space = self._footprint_open(heights, ahead, gsd)
+        if not open_space.any():
+            # No open space within reach of the carry: the push keeps its nominal length.
+            return np.asarray(origin + unit * self.push_length / along_m, dtype=float)
+        return np.asarray(ahead[int(np.argmax(open_space))], dtype=float)
 
     def _trajectory(
         self, cell: CellModel, start_w: FloatArray, end_w: FloatArray
@@ -384,20 +503,14 @@ def _pair(point: FloatArray) -> tuple[float, float]:
     return (float(point[0]), float(point[1]))
 
 
-def _back_project(scene: Scene, px: FloatArray) -> FloatArray | None:
-    """World point of pixel `px` at its depth (median of the valid 3 x 3 neighbours)."""
-    assert scene.depth is not None and scene.intrinsics is not None and scene.pose is not None
+def _on_plane(scene: Scene, px: FloatArray, z: float) -> FloatArray | None:
+    """World point where the ray of pixel `px` meets the horizontal plane at height `z`."""
+    assert scene.intrinsics is not None and scene.pose is not None
     k = scene.intrinsics
-    rows, cols = scene.depth.shape
-    col, row = int(round(float(px[0]))), int(round(float(px[1])))
-    patch = np.asarray(
-        scene.depth[max(row - 1, 0) : row + 2, max(col - 1, 0) : col + 2], dtype=float
-    )
-    valid = patch[np.isfinite(patch) & (patch > 0.0)]
-    if not (0 <= row < rows and 0 <= col < cols) or valid.size == 0:
+    ray = scene.pose[:3, :3] @ np.array([(px[0] - k.cx) / k.fx, (px[1] - k.cy) / k.fy, 1.0])
+    origin = scene.pose[:3, 3]
+    if abs(float(ray[2])) < 1e-12 or (z - origin[2]) / ray[2] <= 0.0:
         return None
-    depth = float(np.median(valid))
-    camera_point = depth * np.array(
-        [(px[0] - k.cx) / k.fx, (px[1] - k.cy) / k.fy, 1.0, 1.0 / depth]
-    )
-    return np.asarray((scene.pose @ camera_point)[:3], dtype=float)
+    point = origin + (z - origin[2]) / ray[2] * ray
+    point[2] = z
+    return np.asarray(point, dtype=float)
