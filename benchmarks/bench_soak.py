@@ -89,6 +89,13 @@ async def soak(port: int, cycles: int, settings: dict[str, object], pid: int) ->
             end = await client.follow_cycle(reply["run_id"], events)
             events.close()
             seconds = time.perf_counter() - started
+            status = end["event"].split(".")[1]
+            if status != "succeeded":
+                # Report why and carry on: a soak counts failures, it does not stop at one.
+                print(f"cycle {k}: {status}: {end.get('cause')}", flush=True)
+                state = (await client.call("status"))["state"]
+                if state in ("FAULTED", "ESTOPPED"):
+                    await client.call("reset")
             row = {
                 "cycle": k,
                 "status": end["event"].split(".")[1],

@@ -45,6 +45,7 @@ import json
 import logging
 import math
 import os
+import queue
 import re
 import secrets
 import sys
@@ -605,15 +606,24 @@ class EnviLineWriter:
         self.header_every = header_every
         self._wavelengths = waves
         self._description = description
-        self._lines = 0
+        self._lines = 0  # written by the thread (what the header may promise)
+        self._accepted = 0
         self._file = open(self.data_file, "wb")
         self._closed = False
+        self._failure: BaseException | None = None
+        # Bounded: a disk slower than the camera holds the stream back (at 350 kB a line,
+        # 256 lines are 90 MB) instead of growing without limit.
+        self._queue: queue.Queue[npt.NDArray[np.uint16] | None] = queue.Queue(maxsize=256)
         self._write_header()
+        self._thread = threading.Thread(
+            target=self._drain, name=f"envi-{self.header.stem}", daemon=True
+        )
+        self._thread.start()
 
     @property
     def lines(self) -> int:
-        """Lines written so far."""
-        return self._lines
+        """Lines accepted so far (all of them are on disk once `close` returns)."""
+        return self._accepted
 
     @property
     def closed(self) -> bool:
@@ -623,9 +633,15 @@ class EnviLineWriter:
     def write(self, counts: npt.NDArray[np.uint16]) -> None:
         """Append one line of raw counts, (samples, bands) = (640, 273) uint16.
 
+        The line is checked here and written by the writer's thread, so the caller (the
+        event loop receiving lines) does not wait on the transpose and the disk; a failed
+        write is raised by the next `write` or by `close`. The array must not be modified
+        afterwards (lines from the bus are read-only views).
+
         Raises:
             ValueError: On any other shape or dtype.
             RuntimeError: After `close`.
+            OSError: A previous line's write failed.
         """
         if self._closed:
             raise RuntimeError(f"{self.header}: the writer is closed; open a new one")
@@ -637,16 +653,37 @@ class EnviLineWriter:
             )
         if counts.dtype != np.uint16:
             raise ValueError(f"a line must be uint16, got {counts.dtype}")
-        # Little-endian on disk ("byte order = 0"). OpenCV's transpose of a (640, 273) uint16
-        # line takes a fifth of the time of numpy's strided copy (31 vs 174 us).
-        if sys.byteorder == "little":
-            self._file.write(cv2.transpose(counts).data)
-        else:
-            self._file.write(np.ascontiguousarray(counts.T, dtype="<u2").data)
-        self._lines += 1
-        if self._lines % self.header_every == 0:
-            self._file.flush()
-            self._write_header()
+        self._raise_failure()
+        self._accepted += 1
+        self._queue.put(counts)
+
+    def _drain(self) -> None:
+        """The writer thread: lines from the queue to the file until the sentinel."""
+        while True:
+            counts = self._queue.get()
+            if counts is None:
+                return
+            if self._failure is not None:
+                continue  # keep draining so that `write` never blocks on a dead writer
+            try:
+                # Little-endian on disk ("byte order = 0"). OpenCV's transpose of a (640, 273)
+                # uint16 line takes a fifth of the time of numpy's strided copy (31 vs 174 us).
+                if sys.byteorder == "little":
+                    self._file.write(cv2.transpose(counts).data)
+                else:
+                    self._file.write(np.ascontiguousarray(counts.T, dtype="<u2").data)
+                self._lines += 1
+                if self._lines % self.header_every == 0:
+                    self._file.flush()
+                    self._write_header()
+            except BaseException as exc:  # handed to the caller's next write or close
+                self._failure = exc
+
+    def _raise_failure(self) -> None:
+        if self._failure is not None:
+            raise OSError(f"{self.data_file}: writing a line failed: {self._failure}") from (
+                self._failure
+            )
 
     def write_block(self, block: npt.NDArray[np.uint16]) -> None:
         """Append lines (n, samples, bands) one by one (a reference recorded at once)."""
@@ -660,12 +697,15 @@ class EnviLineWriter:
         if self._closed:
             return self.header
         self._closed = True
+        self._queue.put(None)
+        self._thread.join()
         try:
             self._file.flush()
             os.fsync(self._file.fileno())
         finally:
             self._file.close()
         self._write_header()
+        self._raise_failure()
         return self.header
 
     def __enter__(self) -> Self:

@@ -125,12 +125,14 @@ def test_wavelengths_span_the_configured_range():
 async def test_lines_keep_their_cadence_in_scaled_real_time():
     from clutterscope.drivers import SimClock
 
-    clock = SimClock(10.0)
+    # Real time: at ten times real time a 6 ms wall-clock exposure is shorter than the wake-up
+    # delays of a loaded machine, and the test measured the machine instead of the camera.
+    clock = SimClock(1.0)
     rail = MockRail(MockRailConfig(initial_position=0.0), clock=clock)
     camera = MockPushbroom(rail=rail, clock=clock)
     async with rail, camera:
         await rail.home()
-        lines = await sweep(rail, camera, 0.02, 0.01)  # 2 s simulated, 0.2 s of wall time
+        lines = await sweep(rail, camera, 0.02, 0.01)  # 2 s, in real time
     stamps = np.array([line.timestamp for line in lines])
     # Loop jitter shortens the next exposure instead of accumulating. The tolerance is wide
     # because this runs against the wall clock: a loaded machine delays single wake-ups, but
