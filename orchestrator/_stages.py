@@ -607,13 +607,17 @@ async def _white_reference(
             max_lines=n,
             poses=False,
         )
-    if len(record.seq) != n:
-        raise StageError(
-            f"white reference: the sweep over the tile gave {len(record.seq)} lines, not {n}"
-        )
+    got = len(record.seq)
+    # The reference is a mean over lines: fewer than asked (a camera whose frames come slower
+    # than its line period, as a split simulated node on a loaded machine) is noisier, not
+    # wrong. Too few to average is a fault.
+    if got < max(2, n // 4):
+        raise StageError(f"white reference: the sweep over the tile gave {got} lines of {n}")
+    if got < n:
+        ctx.run.add_event("short_reference", f"white reference: {got} lines of {n} over the tile")
     mean = _mean_counts(header)
     return {
-        "lines": n,
+        "lines": got,
         "mean_counts": mean,
         "rail_speed": speed,
         "camera_y": [y + half, y - half],
