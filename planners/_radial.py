@@ -332,7 +332,7 @@ class RadialPushPlanner:
             if (
                 not plan.ok
                 and candidate.start_px is not None
-                and candidate.end_px is not candidate.short_end_px
+                and float(np.hypot(*(candidate.end_px - candidate.short_end_px))) > 1.0
             ):
                 # A push carried on to open space may end beyond the arm's reach; the
                 # `push_length` one may not.
