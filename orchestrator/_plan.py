@@ -124,52 +124,14 @@ def plan_scene(
         out_dir: Where to write plans.json and plans.png; None writes nothing.
         cell: The workcell model; the simulated cell's by default.
     """
-    try:
-        planner_class = registry.planner(planner)
-    except PluginError as exc:
-        raise UserError(str(exc)) from exc
-    result_file = detect_dir / "result.json"
-    try:
-        result = json.loads(result_file.read_text())
-        scene_path = Path(result["scene"])
-        scores = np.load(detect_dir / "scores.npy")
-        labels = np.load(detect_dir / "superpixels.npy")
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise UserError(
-            f"{detect_dir}: not a folder `clutterscope detect --out` wrote ({exc})"
-        ) from exc
-    try:
-        scene = load_scene(scene_path).scene
-    except SceneError as exc:
-        raise UserError(str(exc)) from exc
-    if scene.depth is None or scene.intrinsics is None or scene.pose is None:
-        raise UserError(
-            f"{scene_path}: planning needs depth, intrinsics and pose (a registered scene)"
-        )
-    if scores.shape != scene.shape[:2] or labels.shape != scene.shape[:2]:
-        raise UserError(f"{detect_dir}: scores {scores.shape} do not fit scene {scene.shape[:2]}")
-    chosen = prioritise(scores, labels.astype(np.int32), scene.valid, k=targets).targets
-    model = cell or simulated_cell_model()
-    started = time.perf_counter()
-    plans = planner_class().plan(scene, scores, chosen, model)
-    seconds = time.perf_counter() - started
-    envelope = SafetyEnvelope(model)
-    verdicts = []
-    for plan in plans:
-        if not plan.ok:
-            verdicts.append((False, tuple(plan.reasons)))
-            continue
-        verdict = check_plan(plan, envelope)
-        verdicts.append((verdict.ok, tuple(verdict.reasons)))
-    outcome = PlanResult(planner, scene_path, plans, verdicts, seconds, out_dir)
-    if out_dir is not None:
-        from ._figures import save_plans
-
-        with staged_output(out_dir) as stage:
-            (stage / "plans.json").write_text(json.dumps(outcome.to_dict(), indent=2) + "\n")
-            rgb = scene.rgb if scene.rgb is not None else np.zeros((*scene.shape[:2], 3), np.uint8)
-            save_plans(plans, rgb, stage / "plans.png")
-    return outcome
+    return plan_detected(
+        registry,
+        detect_dir,
+        cell=cell or simulated_cell_model(),
+        planner=planner,
+        targets=targets,
+        out_dir=out_dir,
+    )
 
 
 def _plan_dict(plan: PushPlan, safe: bool, reasons: tuple[str, ...]) -> dict[str, Any]:

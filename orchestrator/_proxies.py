@@ -260,6 +260,12 @@ class DriverProxy:
         """Start a job and wait for its result (raising its failure as a driver error)."""
         accepted = await self._call(verb, {**params, "timeout": timeout})
         job = int(accepted["job"])
+        event = await self._job_event(verb, job, timeout)
+        result = event.get("result", {})
+        return result if isinstance(result, dict) else {}
+
+    async def _job_event(self, verb: str, job: int, timeout: float) -> dict[str, Any]:
+        """The completion event of `job`; its failure raised as a driver error."""
         event = self._events.pop(job, None)
         if event is None:
             waiter: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
@@ -277,8 +283,7 @@ class DriverProxy:
                 self._waiters.pop(job, None)
         if str(event.get("event", "")).endswith(".failed"):
             raise _error_from(event, self.device)
-        result = event.get("result", {})
-        return result if isinstance(result, dict) else {}
+        return event
 
 
 class _StoppableProxy(DriverProxy):
@@ -397,18 +402,8 @@ class TofProxy(DriverProxy):
         """Capture one frame."""
         accepted = await self._call("capture", {"timeout": timeout})
         job = int(accepted["job"])
-        # Wait for the completion, then for the frame (published just before it).
-        event = self._events.pop(job, None)
-        if event is None:
-            waiter: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
-            self._waiters[job] = waiter
-            try:
-                async with asyncio.timeout(timeout + _JOB_GRACE):
-                    event = await waiter
-            finally:
-                self._waiters.pop(job, None)
-        if str(event.get("event", "")).endswith(".failed"):
-            raise _error_from(event, self.device)
+        # The completion first, then the frame (published just before it).
+        await self._job_event("capture", job, timeout)
         try:
             async with asyncio.timeout(_TAIL_GRACE):
                 while job not in self._frames:

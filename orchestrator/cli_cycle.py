@@ -188,6 +188,16 @@ def _client(args: argparse.Namespace) -> Any:
     return DaemonClient(zenoh_config(settings), cell or "sim-cell", timeout=args.timeout)
 
 
+def _call(args: argparse.Namespace, verb: str, params: dict[str, Any] | None = None) -> Any:
+    """One verb to the daemon over a client session of its own."""
+
+    async def main() -> Any:
+        async with _client(args) as client:
+            return await client.call(verb, params)
+
+    return _run(main)
+
+
 def _print_json(document: Any) -> None:
     print(json.dumps(document, indent=2, default=str))
 
@@ -421,11 +431,7 @@ def _cmd_cycle_start(args: argparse.Namespace) -> int:
 def _cmd_cycle_verb(args: argparse.Namespace) -> int:
     params = {"reason": args.reason} if args.verb in ("abort", "estop") else {}
 
-    async def main() -> Any:
-        async with _client(args) as client:
-            return await client.call(args.verb, params)
-
-    reply = _run(main)
+    reply = _call(args, args.verb, params)
     if args.json:
         _print_json(reply)
     else:
@@ -459,11 +465,7 @@ def _cmd_cycle_watch(args: argparse.Namespace) -> int:
 
 
 def _cmd_drivers(args: argparse.Namespace) -> int:
-    async def main() -> Any:
-        async with _client(args) as client:
-            return await client.call("drivers")
-
-    reply = _run(main)
+    reply = _call(args, "drivers")
     if args.json:
         _print_json(reply)
         return 0
@@ -480,11 +482,7 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
 
 
 def _cmd_runs_list(args: argparse.Namespace) -> int:
-    async def main() -> Any:
-        async with _client(args) as client:
-            return await client.call("runs", {"limit": args.limit})
-
-    reply = _run(main)
+    reply = _call(args, "runs", {"limit": args.limit})
     if args.json:
         _print_json(reply)
         return 0
@@ -496,11 +494,7 @@ def _cmd_runs_list(args: argparse.Namespace) -> int:
 
 
 def _cmd_runs_show(args: argparse.Namespace) -> int:
-    async def main() -> Any:
-        async with _client(args) as client:
-            return await client.call("run", {"run_id": args.run})
-
-    reply = _run(main)
+    reply = _call(args, "run", {"run_id": args.run})
     report = Path(reply["path"]) / "report.html"
     if args.open:
         if not report.exists():
