@@ -46,6 +46,7 @@ __all__ = [
     "RpcHandler",
     "Subscription",
     "dumps",
+    "release_free_memory",
     "tune_allocator",
 ]
 
@@ -88,6 +89,32 @@ def tune_allocator() -> None:
         libc.mallopt(m_trim_threshold, 256 << 20)
     except (OSError, AttributeError) as exc:  # not glibc (musl has no mallopt)
         logger.debug("mallopt not available: %s", exc)
+
+
+def release_free_memory() -> bool:
+    """Hand the heap's free pages back to the kernel (glibc's ``malloc_trim``); False elsewhere.
+
+    With `tune_allocator`'s high trim threshold, and one glibc arena per thread that ever
+    allocated, the memory a cycle freed (scan cubes, detector buffers) stays resident: a
+    daemon's RSS would climb for several cycles to the sum of the arenas' peaks, which looks
+    like a leak on a months-long deployment. The daemon calls this when a cycle ends, an idle
+    moment, so a cycle's transient memory is returned and the next cycle starts from the same
+    footprint. Takes milliseconds; call it off the event loop.
+    """
+    import ctypes
+    import ctypes.util
+    import sys
+
+    name = ctypes.util.find_library("c")
+    if not sys.platform.startswith("linux") or name is None:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        libc.malloc_trim(0)
+    except (OSError, AttributeError) as exc:  # not glibc
+        logger.debug("malloc_trim not available: %s", exc)
+        return False
+    return True
 
 
 def _jsonable(value: Any) -> Any:

@@ -32,7 +32,7 @@ from pydantic import Field
 from clutterscope.drivers import DriverError, Lifecycle
 from clutterscope.plugins import PluginError, PluginRegistry, load_registry
 
-from ._bus import Bus, Request, RpcError, dumps
+from ._bus import Bus, Request, RpcError, dumps, release_free_memory
 from ._config import DRIVER_KINDS, DaemonConfig, zenoh_config
 from ._cycle import CycleRunner, CycleSpec, Interlock
 from ._errors import BusError, TransitionError
@@ -51,6 +51,8 @@ ORCHESTRATOR = "orchestrator"
 """The daemon's component name on the bus."""
 
 _STATE_HEARTBEAT = 1.0
+# The runner's last event of a cycle, whatever its outcome; the daemon is idle after it.
+_CYCLE_ENDS = frozenset({"cycle.succeeded", "cycle.failed", "cycle.stopped"})
 
 
 class _Start(Params):
@@ -104,6 +106,7 @@ class Daemon:
         self._events: Any = None
         self._state_pub: Any = None
         self._interrupted: list[str] = []
+        self._background: set[asyncio.Task[Any]] = set()
 
     @property
     def run_root(self) -> Path:
@@ -405,6 +408,13 @@ class Daemon:
         except Exception:  # observers never affect the cycle
             logger.exception("publishing %s failed", name)
         self.registry.notify(event)
+        if name in _CYCLE_ENDS:
+            self._in_background(asyncio.to_thread(release_free_memory))
+
+    def _in_background(self, work: Any) -> None:
+        task = asyncio.get_running_loop().create_task(work)
+        self._background.add(task)  # the loop keeps only weak references to tasks
+        task.add_done_callback(self._background.discard)
 
     async def _heartbeat(self) -> None:
         while True:
@@ -430,3 +440,5 @@ class Daemon:
                 await runner.abort("the daemon is shutting down")
             except (TransitionError, DriverError, BusError) as exc:
                 logger.error("aborting the cycle on shutdown: %s", exc)
+        # A cycle's end leaves its memory release running in a thread; let it finish.
+        await asyncio.gather(*self._background, return_exceptions=True)
