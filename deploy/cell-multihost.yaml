@@ -49,7 +49,7 @@ cycle:
   detector: kmeans-ae
   planner: radial-push
   pushes: 3
-  targets: 3
+  targets: 6
   passes: 3
   registration: homography
   rescan: full

@@ -43,7 +43,7 @@ cycle:
   planner: radial-push
   planner_params: {}
   pushes: 3                       # 0 = scan, detect and plan without touching the pile
-  targets: 3                      # top-k superpixels pushed towards
+  targets: 6                      # top-k superpixels planned; pushes run on the first safe
   passes: 3                       # pushbroom passes per scan
   registration: geometric         # geometric | homography
   rescan: full                    # full | tof

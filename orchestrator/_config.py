@@ -273,8 +273,9 @@ class CycleConfig(_Model):
     """Keyword arguments of the planner's constructor."""
     pushes: int = Field(default=3, ge=0)
     """Pushes per cycle; 0 scans, detects and plans without touching the pile."""
-    targets: int = Field(default=3, ge=1)
-    """Top-k superpixel targets the planner pushes towards."""
+    targets: int = Field(default=6, ge=1)
+    """Top-k superpixel targets planned for; the pushes run on the first safe plans in
+    priority order, so targets beyond `pushes` stand in for ones with no safe push."""
     passes: int = Field(default=3, ge=1)
     """Pushbroom passes per scan, mosaicked from the centre out."""
     registration: Literal["geometric", "homography"] = "geometric"

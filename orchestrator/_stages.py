@@ -186,8 +186,11 @@ class CycleSettings(BaseModel):
     """Keyword arguments of the planner's constructor."""
     pushes: int = Field(3, ge=0)
     """Pushes per cycle (paper.md section 7: three)."""
-    targets: int = Field(3, ge=1)
-    """Targets planned for (top-k superpixels by priority)."""
+    targets: int = Field(6, ge=1)
+    """Targets planned for (top-k superpixels by priority). More than `pushes`: the pushes
+    run on the first safe plans in priority order, and a target whose push is unreachable,
+    blocked or unsafe gives its turn to the next one (paper.md section 7 runs three pushes
+    on the three most likely anomalies; here the three most likely that can be pushed)."""
     passes: int = Field(3, ge=1)
     """Pushbroom passes, side by side across the track (`pass_plans`)."""
     pass_spacing: float = Field(0.10, gt=0)
