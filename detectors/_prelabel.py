@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from threadpoolctl import threadpool_limits
 
 from ._rx import pixel_statistics
 from ._scene import Scene, SceneError
@@ -125,7 +126,11 @@ def fit_mnf(scene: Scene, n_components: int, *, random_state: int = 0) -> MNF:
     # A ridge keeps the problem definite where the noise vanishes in some direction (clean
     # synthetic data, clipped bands).
     ridge = 1e-9 * float(np.trace(noise)) / bands + 1e-30
-    values, vectors = scipy.linalg.eigh(signal, noise + ridge * np.eye(bands))
+    # One BLAS thread: for a bands x bands problem threads gain nothing, and on a busy machine
+    # OpenBLAS's spinning threads made this call 10x slower (425 ms against 41 ms at load 3 on
+    # 2 cores) while scipy's LAPACK wrapper holds the GIL, stalling a daemon's event loop.
+    with threadpool_limits(limits=1, user_api="blas"):
+        values, vectors = scipy.linalg.eigh(signal, noise + ridge * np.eye(bands))
     order = np.argsort(values)[::-1]
     keep = order[:n_components]
     return MNF(mean=mean, components=vectors[:, keep], snr=values[keep], eigenvalues=values[order])

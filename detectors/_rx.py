@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 import scipy.linalg
 from scipy.linalg import blas
+from threadpoolctl import threadpool_limits
 
 from ._base import BaseDetector
 from ._scene import Scene, SceneError
@@ -148,11 +149,19 @@ class RXDetector(BaseDetector):
         self.covariance_ = moments[:bands, :bands] / count - np.outer(offset, offset)
 
     def _condition(self) -> float:
-        eigenvalues = np.linalg.eigvalsh(self.covariance_)
+        with threadpool_limits(limits=1, user_api="blas"):  # as in _factorise
+            eigenvalues = np.linalg.eigvalsh(self.covariance_)
         top = float(eigenvalues[-1])
         return float(top / eigenvalues[0]) if eigenvalues[0] > _PINV_RCOND * top else np.inf
 
     def _factorise(self) -> None:
+        # One BLAS thread for the bands x bands factorisations: threads gain nothing at this
+        # size, and on a busy machine OpenBLAS's spinning threads made the Cholesky 30x slower
+        # while scipy's wrappers hold the GIL, stalling the event loop of a daemon running RX.
+        with threadpool_limits(limits=1, user_api="blas"):
+            self._factorise_covariance()
+
+    def _factorise_covariance(self) -> None:
         self.condition_number_ = self._condition()
         if self.precision == "auto":
             float32 = self.condition_number_ <= _FLOAT32_SCORE_MAX_CONDITION

@@ -73,6 +73,40 @@ class _Run(Params):
     run_id: str = Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._-]+$")
 
 
+def _import_stage_modules(registry: PluginRegistry, cycle: Any) -> None:
+    """Import what the cycle's stages would import on first use, before the daemon serves.
+
+    An import in a stage's worker thread holds the GIL for up to 0.8 s at a time (measured
+    with torch, PIL and scikit-learn while the detect stage ran), so the first cycle's status
+    answers would wait on them. The configured detector and planner are loaded, with their
+    dependencies; a plugin that fails to load is reported when a cycle asks for it.
+    """
+    import importlib
+    import importlib.util
+
+    from . import _figures
+
+    _figures._pyplot()  # matplotlib with the headless backend the figures use
+    for name in (
+        "cv2",
+        "scipy.linalg",
+        "skimage.segmentation",
+        "sklearn.cluster",
+        "sklearn.metrics",
+        "spectral.io.envi",
+        "yaml",
+        "clutterscope.orchestrator._report",
+        "torch",
+    ):
+        if importlib.util.find_spec(name.split(".")[0]) is not None:
+            importlib.import_module(name)
+    for load, plugin in ((registry.detector, cycle.detector), (registry.planner, cycle.planner)):
+        try:
+            load(plugin)
+        except PluginError as exc:
+            logger.warning("%s", exc)
+
+
 def software_versions() -> dict[str, str]:
     """Versions recorded in every run.json."""
     versions = {"python": platform.python_version()}
@@ -115,6 +149,7 @@ class Daemon:
 
     async def serve(self, stop: asyncio.Event) -> None:
         """Run until `stop` is set."""
+        await asyncio.to_thread(_import_stage_modules, self.registry, self.config.cycle)
         async with AsyncExitStack() as stack:
             bus = await stack.enter_async_context(
                 Bus(zenoh_config(self.config.zenoh), self.config.cell)
