@@ -130,7 +130,7 @@ def test_cycle_settings_forbid_unknown_keys_and_a_scan_towards_plus_y():
     assert (settings.detector, settings.pushes, settings.targets, settings.passes) == (
         "kmeans-ae",
         3,
-        3,
+        6,
         3,
     )
     with pytest.raises(ValueError, match="extra"):
