@@ -11,20 +11,33 @@ cycle to the end of the last (the bar: no growth beyond the first cycle's).
 
     .venv/bin/python benchmarks/bench_soak.py --cycles 20
     .venv/bin/python benchmarks/bench_soak.py --cycles 20 --set detector=rx   # faster cycles
+    .venv/bin/python benchmarks/bench_soak.py --cycles 2 --set detector=rx --set passes=1 \
+        --loop-debug 50                                     # where the daemon's loop stalls
+
+With `--loop-debug MS`, the daemon's event loop runs in asyncio debug mode with
+`slow_callback_duration` at MS, and a watchdog thread in the daemon pings the loop every 10 ms
+and, while a ping waits longer than MS, samples the main thread's stack every 5 ms. At the end
+the script prints the stalls by state and the code they were spent in, and the slowest
+callbacks asyncio logged. A stall whose samples sit in the selector is the loop waiting for the
+GIL (another thread holds it), not the loop's own work.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from clutterscope.orchestrator._client import DaemonClient
 from clutterscope.orchestrator._config import ZenohSettings, default_config, zenoh_config
@@ -56,9 +69,15 @@ def parse_settings(items: list[str]) -> dict[str, object]:
     return out
 
 
-async def soak(port: int, cycles: int, settings: dict[str, object], pid: int) -> list[dict]:
+async def soak(
+    port: int,
+    cycles: int,
+    settings: dict[str, object],
+    pid: int,
+    timeline: list[tuple[float, str]],
+) -> list[dict[str, Any]]:
     client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
-    rows = []
+    rows: list[dict[str, Any]] = []
     deadline = time.monotonic() + 180
     while True:
         try:
@@ -74,8 +93,10 @@ async def soak(port: int, cycles: int, settings: dict[str, object], pid: int) ->
     async def poll() -> None:
         while True:
             t0 = time.perf_counter()
+            asked = time.time()
             status = await client.call("status")
             latencies.setdefault(status["state"], []).append(time.perf_counter() - t0)
+            timeline.append((asked, status["state"]))
             await asyncio.sleep(0.05)
 
     poller = asyncio.create_task(poll())
@@ -123,7 +144,144 @@ async def soak(port: int, cycles: int, settings: dict[str, object], pid: int) ->
     return rows
 
 
+# --- loop debugging: runs inside the daemon process ------------------------------------------
+
+_PROJECT = str(Path(__file__).resolve().parents[1]) + os.sep
+_VENV = os.sep + ".venv" + os.sep
+
+
+def _site(frame: Any) -> str:
+    """Where a thread is: up to three project frames, innermost first, and the innermost one."""
+    project: list[str] = []
+    inner = None
+    while frame is not None:
+        code = frame.f_code
+        where = f"{Path(code.co_filename).name}:{frame.f_lineno} {code.co_name}"
+        inner = inner or where
+        if code.co_filename.startswith(_PROJECT) and _VENV not in code.co_filename:
+            if not code.co_filename.endswith("bench_soak.py"):
+                project.append(where)
+        frame = frame.f_back
+    chain = " < ".join(project[:3]) or "(no project frame)"
+    return f"{chain}  [innermost: {inner}]"
+
+
+class _LoopWatchdog:
+    """Pings a loop from a thread; while a ping is late, samples the loop thread's stack."""
+
+    def __init__(self, threshold: float) -> None:
+        self.threshold = threshold
+        self.stalls: list[dict[str, Any]] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread_id = 0
+        self._stop = threading.Event()
+
+    def attach(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._thread_id = threading.get_ident()
+        threading.Thread(target=self._run, name="loop-watchdog", daemon=True).start()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _run(self) -> None:
+        loop = self._loop
+        assert loop is not None
+        while not self._stop.wait(0.01):
+            ack = threading.Event()
+            started, wall = time.perf_counter(), time.time()
+            try:
+                loop.call_soon_threadsafe(ack.set)
+            except RuntimeError:  # the loop closed
+                return
+            if ack.wait(self.threshold):
+                continue
+            samples: collections.Counter[str] = collections.Counter()
+            while not ack.wait(0.005):
+                frame = sys._current_frames().get(self._thread_id)
+                samples[_site(frame)] += 1
+            self.stalls.append(
+                {
+                    "time": wall,
+                    "seconds": time.perf_counter() - started,
+                    "samples": dict(samples),
+                }
+            )
+
+
+def _serve_daemon(config: Path, threshold_ms: float, report: Path) -> int:
+    """Run `clutterscope daemon` with a debug-mode loop and a watchdog; write the stalls."""
+    watchdog = _LoopWatchdog(threshold_ms / 1000)
+
+    class Policy(asyncio.DefaultEventLoopPolicy):
+        def new_event_loop(self) -> asyncio.AbstractEventLoop:
+            loop = super().new_event_loop()
+            loop.set_debug(True)
+            loop.slow_callback_duration = threshold_ms / 1000
+            watchdog.attach(loop)
+            return loop
+
+    asyncio.set_event_loop_policy(Policy())
+    # Debug mode records where every handle, future and task was created, and each stack
+    # walk stats the source files linecache holds (thousands, with torch): that bookkeeping
+    # was the largest "stall" of a debug-mode daemon. The C futures call the traceback
+    # module they imported at start-up, so the check is turned off where they all end up.
+    import linecache
+
+    linecache.checkcache = lambda filename=None: None
+    from clutterscope.orchestrator.cli import main as cli_main
+
+    try:
+        return cli_main(["daemon", "--config", str(config)])
+    finally:
+        watchdog.stop()
+        report.write_text(json.dumps(watchdog.stalls))
+
+
+def _state_at(timeline: list[tuple[float, str]], when: float) -> str:
+    state = "?"
+    for asked, name in timeline:
+        if asked > when:
+            break
+        state = name
+    return state
+
+
+def print_stalls(
+    stalls: list[dict[str, Any]], timeline: list[tuple[float, str]], log: str, top: int
+) -> None:
+    """Summarise the watchdog's stalls by state and by code, and asyncio's slow callbacks."""
+    by_state: dict[str, list[float]] = {}
+    by_site: dict[str, list[float]] = {}
+    for stall in stalls:
+        by_state.setdefault(_state_at(timeline, stall["time"]), []).append(stall["seconds"])
+        total = sum(stall["samples"].values()) or 1
+        for where, n in stall["samples"].items():
+            # A stall's time is shared among the places it was sampled in.
+            by_site.setdefault(where, []).append(stall["seconds"] * n / total)
+    print("\nloop stalls by state: count, total s, max ms")
+    for state, values in sorted(by_state.items()):
+        print(f"  {state:12s} {len(values):6d} {sum(values):8.2f} {1000 * max(values):8.1f}")
+    print(f"\nloop stall time by where the loop thread was (top {top}): stalls, total s, max ms")
+    ranked = sorted(by_site.items(), key=lambda kv: -sum(kv[1]))[:top]
+    for where, values in ranked:
+        print(f"  {len(values):5d} {sum(values):7.2f} {1000 * max(values):7.1f}  {where}")
+    pattern = re.compile(r"Executing (.*) took (\d+\.\d+) seconds")
+    slow: dict[str, list[float]] = {}
+    for line in log.splitlines():
+        match = pattern.search(line)
+        if match:
+            what = re.sub(r" at 0x[0-9a-f]+| created at [^>]*|\d{2,}", "", match.group(1))
+            slow.setdefault(what[:200], []).append(float(match.group(2)))
+    print(f"\nasyncio slow callbacks (top {top}): count, total s, max ms")
+    for what, values in sorted(slow.items(), key=lambda kv: -sum(kv[1]))[:top]:
+        print(f"  {len(values):5d} {sum(values):7.2f} {1000 * max(values):7.1f}  {what}")
+
+
 def main() -> None:
+    if len(sys.argv) == 5 and sys.argv[1] == "--serve-daemon":
+        # The daemon side of --loop-debug: config, threshold (ms), stall report path.
+        sys.exit(_serve_daemon(Path(sys.argv[2]), float(sys.argv[3]), Path(sys.argv[4])))
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=20)
     parser.add_argument(
@@ -134,8 +292,21 @@ def main() -> None:
         help="cycle setting, e.g. detector=rx",
     )
     parser.add_argument("--json", type=Path, help="also write the rows as JSON here")
+    parser.add_argument(
+        "--loop-debug",
+        type=float,
+        metavar="MS",
+        help="asyncio debug mode in the daemon, slow callbacks and loop stalls over MS ms",
+    )
+    parser.add_argument("--top", type=int, default=15, help="stall sites to list (--loop-debug)")
+    parser.add_argument("--daemon-log", type=Path, help="keep the daemon's log here")
     args = parser.parse_args()
+    if args.cycles < 1:
+        parser.error("--cycles must be >= 1")
+    if args.loop_debug is not None and not args.loop_debug > 0:
+        parser.error("--loop-debug needs a threshold > 0 ms")
     port = free_port()
+    timeline: list[tuple[float, str]] = []
     with tempfile.TemporaryDirectory() as tmp:
         config = default_config().model_dump(mode="json")
         config["zenoh"] = {
@@ -146,25 +317,29 @@ def main() -> None:
         config["run_store"] = {"path": str(Path(tmp) / "runs")}
         path = Path(tmp) / "soak.yaml"
         path.write_text(json.dumps(config))
-        log = open(Path(tmp) / "daemon.log", "wb")
-        daemon = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "clutterscope.orchestrator.cli",
-                "daemon",
-                "--config",
-                str(path),
-            ],
-            stdout=log,
-            stderr=log,
-        )
-        try:
-            rows = asyncio.run(soak(port, args.cycles, parse_settings(args.set), daemon.pid))
-        finally:
-            daemon.terminate()
-            daemon.wait(60)
-            log.close()
+        log_path = Path(tmp) / "daemon.log"
+        report = Path(tmp) / "stalls.json"
+        if args.loop_debug is None:
+            command = [sys.executable, "-m", "clutterscope.orchestrator.cli", "daemon"]
+            command += ["--config", str(path)]
+        else:
+            command = [sys.executable, __file__, "--serve-daemon", str(path)]
+            command += [str(args.loop_debug), str(report)]
+        with open(log_path, "wb") as log:
+            daemon = subprocess.Popen(command, stdout=log, stderr=log)
+            try:
+                rows = asyncio.run(
+                    soak(port, args.cycles, parse_settings(args.set), daemon.pid, timeline)
+                )
+            finally:
+                daemon.terminate()
+                daemon.wait(60)
+        log_text = log_path.read_text(errors="replace")
+        if args.daemon_log is not None:
+            args.daemon_log.write_text(log_text)
+        if args.loop_debug is not None:
+            stalls = json.loads(report.read_text()) if report.is_file() else []
+            print_stalls(stalls, timeline, log_text, args.top)
     first, last = rows[1], rows[-1]
     print()
     print(

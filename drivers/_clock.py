@@ -4,7 +4,14 @@ Every mock reads the time from one `SimClock` and waits on it, so timestamps sta
 across devices (a pushbroom line's timestamp and the rail position it reports agree) whatever
 the time scale: 1.0 runs in real time, 10.0 ten times faster, and 0.0 as fast as the machine
 can, with simulated time jumping straight to the next pending wake-up once every task is idle.
+
+Two things are not sleeps and must not let virtual time run on: blocking work handed to a
+thread (rendering, physics), which takes no simulated time and holds the clock while it runs
+(`SimClock.hold`), and a wait for what another task or process does, such as the rail starting
+on a command still on the bus (`Clock.wait_for`).
 """
+
+# ruff: noqa: ASYNC109 -- a wait's timeout is in this clock's seconds, not asyncio's (STYLE.md 4)
 
 from __future__ import annotations
 
@@ -14,9 +21,12 @@ import itertools
 import logging
 import math
 import time
-from typing import Protocol, runtime_checkable
+from collections.abc import Awaitable, Callable
+from typing import Protocol, TypeVar, runtime_checkable
 
-__all__ = ["Clock", "SimClock"]
+__all__ = ["Clock", "Offload", "SimClock", "run_inline"]
+
+T = TypeVar("T")
 
 logger = logging.getLogger(__name__)
 
@@ -24,6 +34,9 @@ logger = logging.getLogger(__name__)
 # few iterations (an event set, a future resolved, a generator resumed) to register its next
 # sleep, and jumping earlier would skip past a wake-up it is about to ask for.
 _SETTLE_ROUNDS = 8
+# Wall seconds between checks of a `wait_for` condition at scale 0 that no clock activity
+# re-checks (a readback that another process updates).
+_WAIT_FOR_WALL_POLL = 0.005
 
 
 @runtime_checkable
@@ -38,6 +51,34 @@ class Clock(Protocol):
         """Wait `dt` seconds of this clock's time."""
         ...
 
+    async def wait_for(self, condition: Callable[[], bool], timeout: float, *, poll: float) -> bool:
+        """Wait until `condition()` holds, checking at least every `poll` seconds.
+
+        For conditions that another task or process makes true (a rail that starts moving
+        on a command), not for the passing of time.
+
+        Returns:
+            Whether the condition held; False once `timeout` seconds have passed without it.
+        """
+        ...
+
+
+class Offload(Protocol):
+    """Runs a blocking callable away from the event loop and awaits its result.
+
+    A simulated cell passes one to its mocks so that rendering and physics leave the loop
+    free; the work takes no simulated time.
+    """
+
+    def __call__(self, work: Callable[[], T], /) -> Awaitable[T]:
+        """Start `work()`; the awaitable gives its result or raises its exception."""
+        ...
+
+
+async def run_inline(work: Callable[[], T], /) -> T:
+    """The default `Offload`: run `work()` right here, on the event loop's thread."""
+    return work()
+
 
 class SimClock:
     """A clock for simulated devices, with a time scale.
@@ -47,7 +88,8 @@ class SimClock:
     while any task can run and jumps to the earliest pending `sleep` deadline when the event
     loop has been idle for a few iterations, so a 100 s rail sweep takes milliseconds. In that
     mode, a task waiting on something other than the clock (a thread, a socket) does not hold
-    time back.
+    time back; blocking work that must take no simulated time holds it explicitly (`hold`,
+    `release`), and `wait_for` waits for a condition without driving time on.
 
     Args:
         time_scale: Simulated seconds per wall-clock second; 0 runs as fast as possible.
@@ -67,6 +109,8 @@ class SimClock:
         self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []
         self._order = itertools.count()
         self._jump_pending = False
+        self._holds = 0
+        self._watchers: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
 
     def __repr__(self) -> str:
         return f"SimClock(time_scale={self.time_scale!r}, now={self.now():.6f})"
@@ -98,6 +142,86 @@ class SimClock:
         # A cancelled sleep cancels its future; the jump skips done futures.
         await future
 
+    def hold(self) -> None:
+        """Keep virtual time where it is until the matching `release()`.
+
+        For work that takes no simulated time but runs outside the event loop (a render in a
+        worker thread): without a hold, the loop would go idle while it runs and time would
+        jump to the next sleeper's deadline, so a rail would move on during a line's render.
+        Holds nest. With `time_scale > 0` time is wall time and a hold changes nothing.
+        Call it, and `release`, on the event loop's thread.
+        """
+        self._holds += 1
+
+    def release(self) -> None:
+        """End one `hold()`; time jumps again once the last hold is released.
+
+        Raises:
+            RuntimeError: If no hold is active.
+        """
+        if self._holds <= 0:
+            raise RuntimeError("SimClock.release() without a matching hold()")
+        self._holds -= 1
+        if self._holds == 0 and self.time_scale == 0 and (self._sleepers or self._watchers):
+            self._schedule_jump(asyncio.get_running_loop())
+
+    async def wait_for(self, condition: Callable[[], bool], timeout: float, *, poll: float) -> bool:
+        """Wait until `condition()` holds, or `timeout` seconds pass.
+
+        With `time_scale > 0`, the condition is checked every `poll` seconds of simulated time
+        and `timeout` counts simulated seconds. With `time_scale == 0`, the wait does not drive
+        virtual time: the condition is checked whenever time is about to jump (so it is seen
+        at the simulated instant it became true) and every few wall milliseconds, and
+        `timeout` counts wall seconds: what is awaited comes from another task or process (a
+        command still on the bus), and virtual time may pass arbitrarily fast, or not at all,
+        meanwhile.
+
+        Args:
+            condition: Checked on the event loop's thread; must not block.
+            timeout: Seconds to wait at most, > 0.
+            poll: Seconds of simulated time between checks when `time_scale > 0`, > 0.
+
+        Returns:
+            True once the condition holds, False on timeout.
+
+        Raises:
+            ValueError: If `timeout` or `poll` is not a positive finite number.
+        """
+        for name, value in (("timeout", timeout), ("poll", poll)):
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"wait_for needs a finite {name} > 0, got {value!r}")
+        if condition():
+            return True
+        if self.time_scale > 0:
+            deadline = self.now() + timeout
+            while True:
+                remaining = deadline - self.now()
+                if remaining <= 0:
+                    return False
+                await self.sleep(min(remaining, poll))
+                if condition():
+                    return True
+        loop = asyncio.get_running_loop()
+        wall_deadline = loop.time() + timeout
+        future: asyncio.Future[None] = loop.create_future()
+        watcher = (condition, future)
+        self._watchers.append(watcher)
+        try:
+            while True:
+                remaining = wall_deadline - loop.time()
+                if remaining <= 0:
+                    return condition()
+                # Not wait_for(): the future outlives a check that times out.
+                await asyncio.wait({future}, timeout=min(remaining, _WAIT_FOR_WALL_POLL))
+                if future.done():
+                    future.result()  # raises what the condition raised
+                    return True
+                if condition():
+                    return True
+        finally:
+            self._watchers.remove(watcher)
+            future.cancel()
+
     def _schedule_jump(self, loop: asyncio.AbstractEventLoop) -> None:
         if not self._jump_pending:
             self._jump_pending = True
@@ -108,6 +232,12 @@ class SimClock:
             loop.call_soon(self._settle, loop, rounds - 1)
             return
         self._jump_pending = False
+        if self._notify_watchers():
+            # A waiter's condition came true at this instant: let it run before time moves.
+            self._schedule_jump(loop)
+            return
+        if self._holds:
+            return  # the last release() schedules the jump
         while self._sleepers and self._sleepers[0][2].done():
             heapq.heappop(self._sleepers)
         if not self._sleepers:
@@ -119,3 +249,19 @@ class SimClock:
                 future.set_result(None)
         if self._sleepers:
             self._schedule_jump(loop)
+
+    def _notify_watchers(self) -> bool:
+        notified = False
+        for condition, future in self._watchers:
+            if future.done():
+                continue
+            try:
+                met = condition()
+            except Exception as exc:  # the waiter raises it, not the loop's callback
+                future.set_exception(exc)
+                notified = True
+                continue
+            if met:
+                future.set_result(None)
+                notified = True
+        return notified

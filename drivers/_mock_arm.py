@@ -9,9 +9,11 @@ line) without an IK solution.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +21,7 @@ import numpy.typing as npt
 import pinocchio as pin
 from pydantic import BaseModel, ConfigDict, Field
 
-from ._clock import Clock
+from ._clock import Clock, Offload, run_inline
 from ._errors import (
     DriverCommandError,
     DriverConnectError,
@@ -41,7 +43,9 @@ FloatArray = npt.NDArray[np.float64]
 HOME_JOINTS = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
 """A folded pose with the flange pointing down, clear of singularities."""
 
-MotionObserver = Callable[[npt.NDArray[np.float64], npt.NDArray[np.float64]], None]
+MotionObserver = Callable[
+    [npt.NDArray[np.float64], npt.NDArray[np.float64]], Awaitable[None] | None
+]
 """`(times (N,) s, joints (N, 6) rad) -> None`: a piece of the path the arm has executed.
 
 Called synchronously as a move runs (at every check of the running move, and when it ends,
@@ -49,6 +53,12 @@ stops or is replaced), with N >= 2 samples in time order: the start and end of t
 every trajectory waypoint in between (1 mm apart on a straight-line move). Consecutive pieces
 share their end and start sample, and pieces without motion are not reported. An observer
 that raises is logged and ignored: it never affects the arm.
+
+An observer may return an awaitable instead (work started in a worker thread, such as
+physics): the arm waits for it at its next check, and a move or `stop()` returns only once the
+observer has taken in every piece so far, so the observer's world is never behind a finished
+move. Return a future or task, already running: the arm does not wait for pieces reported
+from synchronous code (`inject_protective_stop`) until its next check.
 """
 
 # Simulated seconds between checks of a running move (stop, protective stop, timeout).
@@ -119,6 +129,9 @@ class MockArm(MockDevice):
         device: Name for errors and logs.
         motion_observer: Told about the executed joint path as the arm moves (see
             `MotionObserver`); a simulated cell uses it to move the arm in its physics.
+        offload: Runs the IK of a straight-line move (tens to hundreds of milliseconds of
+            computation) off the event loop, in no simulated time; defaults to running it
+            inline.
     """
 
     kind: DeviceKind = "arm"
@@ -130,6 +143,7 @@ class MockArm(MockDevice):
         clock: Clock | None = None,
         device: str | None = None,
         motion_observer: MotionObserver | None = None,
+        offload: Offload | None = None,
     ) -> None:
         self.config = config if config is not None else MockArmConfig()
         super().__init__(clock=clock, faults=self.config.faults, device=device)
@@ -141,6 +155,8 @@ class MockArm(MockDevice):
         self._motions = 0  # bumped whenever the running trajectory is replaced or cut short
         self._observer = motion_observer
         self._reported_until = self.clock.now()  # the observer has seen the path up to here
+        self._observing: list[asyncio.Future[None]] = []  # pieces the observer still takes in
+        self._offload: Offload = offload if offload is not None else run_inline
 
     @property
     def joints(self) -> FloatArray:
@@ -215,8 +231,8 @@ class MockArm(MockDevice):
         """Move the flange along a straight line to `base_T_tool` and return when there.
 
         The orientation turns uniformly about one axis (slerp) while the position moves. The
-        IK points are solved before the arm moves, synchronously (about 0.3 ms per point), so
-        that simulated time does not run on while planning when the clock's scale is 0.
+        IK points are solved before the arm moves (about 0.3 ms per point), through `offload`,
+        which takes no simulated time.
 
         Args:
             base_T_tool: Target flange pose (4, 4) in the base frame.
@@ -257,6 +273,33 @@ class MockArm(MockDevice):
                 device=self.device,
                 code="unreachable",
             )
+        path = await self._offload(lambda: self._line_path(q0, start, target, rotation, steps))
+        # A protective stop injected while the points were solved refuses the move too.
+        self._refuse_if_protective_stop()
+        duration = max(distance / speed, angle / _TOOL_ROTATION_SPEED)
+        times = np.linspace(0.0, duration, steps + 1)
+        joint_speed = np.abs(np.diff(path, axis=0)) / np.diff(times)[:, None]
+        too_fast = joint_speed > SPEED_LIMITS * (1 + _SPEED_SLACK)
+        if too_fast.any():
+            k, j = np.argwhere(too_fast)[0]
+            raise DriverCommandError(
+                f"at {speed} m/s, joint {j} would need {joint_speed[k, j]:.3f} rad/s near point "
+                f"{k} of the line (limit {SPEED_LIMITS[j]:.3f} rad/s); slow down",
+                device=self.device,
+                code="speed_limit",
+            )
+        self._log.debug("%s move_line: %d points over %.3f s", self.device, steps, duration)
+        await self._execute(times, path, timeout, "line")
+
+    def _line_path(
+        self,
+        q0: FloatArray,
+        start: FloatArray,
+        target: FloatArray,
+        rotation: FloatArray,
+        steps: int,
+    ) -> FloatArray:
+        """Joints (steps + 1, 6) along the straight line, each IK warm-started from the last."""
         path = np.empty((steps + 1, 6))
         path[0] = q0
         for k in range(1, steps + 1):
@@ -275,23 +318,13 @@ class MockArm(MockDevice):
                     code=code,
                 )
             path[k] = result.q
-        duration = max(distance / speed, angle / _TOOL_ROTATION_SPEED)
-        times = np.linspace(0.0, duration, steps + 1)
-        joint_speed = np.abs(np.diff(path, axis=0)) / np.diff(times)[:, None]
-        too_fast = joint_speed > SPEED_LIMITS * (1 + _SPEED_SLACK)
-        if too_fast.any():
-            k, j = np.argwhere(too_fast)[0]
-            raise DriverCommandError(
-                f"at {speed} m/s, joint {j} would need {joint_speed[k, j]:.3f} rad/s near point "
-                f"{k} of the line (limit {SPEED_LIMITS[j]:.3f} rad/s); slow down",
-                device=self.device,
-                code="speed_limit",
-            )
-        self._log.debug("%s move_line: %d points over %.3f s", self.device, steps, duration)
-        await self._execute(times, path, timeout, "line")
+        return path
 
     async def stop(self, *, success: bool = True) -> None:
-        """Stop where the arm is (no deceleration ramp on the mock); no-op when still."""
+        """Stop where the arm is (no deceleration ramp on the mock); no-op when still.
+
+        Returns once the motion observer has taken in the path up to the stop.
+        """
         self._require_open("stop")
         if self._faults.disconnected:
             raise DriverConnectError(
@@ -301,6 +334,7 @@ class MockArm(MockDevice):
             self._halt()
             log = self._log.info if success else self._log.warning
             log("%s stopped (success=%s)", self.device, success)
+        await self._wait_for_observer()
 
     async def _safe_state(self, *, success: bool) -> None:
         await self.stop(success=success)
@@ -324,10 +358,30 @@ class MockArm(MockDevice):
         if np.all(np.abs(joints - joints[0]) <= _AT_TARGET):
             return
         try:
-            self._observer(times, joints)
+            pending = self._observer(times, joints)
         except Exception:
             # The observer is a bystander (a simulation, a recorder): the arm goes on.
             self._log.exception("%s: motion observer failed", self.device)
+            return
+        if pending is not None:
+            self._observing.append(asyncio.ensure_future(pending))
+
+    async def _wait_for_observer(self) -> None:
+        """Wait until the observer has taken in every piece reported so far."""
+        while self._observing:
+            pending = self._observing[0]
+            try:
+                # Shielded: a cancelled move must not cancel a piece the observer has queued;
+                # the piece stays listed, for the next wait.
+                await asyncio.shield(pending)
+            except asyncio.CancelledError:
+                if not pending.cancelled():
+                    raise
+            except Exception:
+                self._log.exception("%s: motion observer failed", self.device)
+            # Another task (a stop during a move) may have waited for it too.
+            with contextlib.suppress(ValueError):
+                self._observing.remove(pending)
 
     def _refuse_if_protective_stop(self) -> None:
         if self._protective_stop:
@@ -406,6 +460,7 @@ class MockArm(MockDevice):
                 now = self.clock.now()
                 if motion == self._motions:
                     self._report_until(now)
+                await self._wait_for_observer()
                 if self._protective_stop:
                     raise InterlockTripped(
                         f"protective stop during the {what} move",

@@ -5,7 +5,8 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import AsyncGenerator, Callable
+import math
+from collections.abc import AsyncGenerator, Awaitable, Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -29,9 +30,14 @@ __all__ = ["DarkRenderer", "LineRenderer", "MockPushbroom", "MockPushbroomConfig
 
 logger = logging.getLogger(__name__)
 
-LineRenderer = Callable[[float, float], npt.NDArray[np.uint16]]
-DarkRenderer = Callable[[int], npt.NDArray[np.uint16]]
-"""`(rail_position m, timestamp s) -> (640, 273) uint16` counts of the line seen there."""
+LineRenderer = Callable[[float, float], npt.NDArray[np.uint16] | Awaitable[npt.NDArray[np.uint16]]]
+"""`(rail_position m, timestamp s) -> (640, 273) uint16` counts of the line seen there.
+
+A renderer may return an awaitable of the counts instead (a render running in a worker
+thread, so that the event loop keeps serving meanwhile); the camera awaits it.
+"""
+DarkRenderer = Callable[[int], npt.NDArray[np.uint16] | Awaitable[npt.NDArray[np.uint16]]]
+"""`n -> (n, 640, 273) uint16` counts of `n` dark lines, or an awaitable of them."""
 
 
 class MockPushbroomConfig(BaseModel):
@@ -65,16 +71,19 @@ class MockPushbroom(MockDevice):
     """A pushbroom camera that streams one line per exposure while the rail moves.
 
     Each line's counts come from the injected `line_renderer` at the mid-exposure rail
-    position and time, so the simulation plugs in without this module importing it.
+    position and time, so the simulation plugs in without this module importing it. The wait
+    for the rail to start is `Clock.wait_for`: at a clock scale of 0 it neither drives virtual
+    time nor times out in it, since the rail starts on a command that may still be on the bus.
 
     Args:
         config: Exposure, bands, dark model and fault knobs; defaults to
             `MockPushbroomConfig()`.
         rail: The rail the camera rides on (its `position` and `moving`).
         clock: Shared simulated clock (share it with the rail); defaults to real time.
-        line_renderer: Renders the counts of one line; defaults to a flat grey target.
-        dark_renderer: Renders `n` dark lines (shutter closed) as (n, 640, 273) counts;
-            defaults to Gaussian counts around `config.dark_level`.
+        line_renderer: Renders the counts of one line (see `LineRenderer`); defaults to a
+            flat grey target.
+        dark_renderer: Renders `n` dark lines (shutter closed) as (n, 640, 273) counts (see
+            `DarkRenderer`); defaults to Gaussian counts around `config.dark_level`.
         device: Name for errors and logs.
     """
 
@@ -117,7 +126,8 @@ class MockPushbroom(MockDevice):
         """Stream lines while the rail moves.
 
         Args:
-            timeout: Seconds to wait for the rail to start moving, and for each line.
+            timeout: Seconds to wait for the rail to start moving (wall seconds when the
+                clock's scale is 0, see `Clock.wait_for`), and for each line.
 
         Yields:
             One `PushbroomLine` per exposure, with strictly increasing `seq`.
@@ -126,19 +136,22 @@ class MockPushbroom(MockDevice):
             DriverTimeoutError: If the rail does not start moving within `timeout`.
         """
         self._require_open("lines")
+        if not (timeout > 0 and math.isfinite(timeout)):
+            raise ValueError(f"timeout must be a finite number of seconds > 0, got {timeout!r}")
         stops = self._stops
-        deadline = self.clock.now() + timeout
-        while not self._rail.moving:
-            if self._stops != stops:
-                return
-            remaining = deadline - self.clock.now()
-            if remaining <= 0:
-                raise DriverTimeoutError(
-                    f"the rail did not start moving within {timeout} s",
-                    device=self.device,
-                    code="timeout",
-                )
-            await self.clock.sleep(min(remaining, self.config.exposure))
+        started = await self.clock.wait_for(
+            lambda: self._rail.moving or self._stops != stops,
+            timeout,
+            poll=self.config.exposure,
+        )
+        if self._stops != stops:
+            return
+        if not started:
+            raise DriverTimeoutError(
+                f"the rail did not start moving within {timeout} s",
+                device=self.device,
+                code="timeout",
+            )
         self._log.debug("%s streaming from %.6f m", self.device, self._rail.position)
         # Exposures end on a fixed cadence, as a camera's line trigger does: a late wake-up
         # (loop jitter, rendering time) shortens the next exposure instead of drifting.
@@ -152,7 +165,10 @@ class MockPushbroom(MockDevice):
             if self._stops != stops:
                 return
             timestamp, position = 0.5 * (t0 + t1), 0.5 * (p0 + p1)
-            counts = self._faults.corrupt(call, self._render(position, timestamp))
+            rendered = self._render(position, timestamp)
+            if not isinstance(rendered, np.ndarray):
+                rendered = await rendered
+            counts = self._faults.corrupt(call, rendered)
             self._seq += 1
             yield PushbroomLine(
                 seq=self._seq, timestamp=timestamp, rail_position=position, counts=counts
@@ -188,7 +204,10 @@ class MockPushbroom(MockDevice):
                 code="timeout",
             )
         await self.clock.sleep(duration)
-        return self._faults.corrupt(call, self._render_dark(n_lines))
+        rendered = self._render_dark(n_lines)
+        if not isinstance(rendered, np.ndarray):
+            rendered = await rendered
+        return self._faults.corrupt(call, rendered)
 
     def _gaussian_dark(self, n_lines: int) -> npt.NDArray[np.uint16]:
         values = self._rng.normal(

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -20,8 +20,12 @@ __all__ = ["FrameRenderer", "MockTof", "MockTofConfig"]
 
 logger = logging.getLogger(__name__)
 
-FrameRenderer = Callable[[], TofFrame]
-"""`() -> TofFrame` of the scene as it is now; the driver stamps the capture time."""
+FrameRenderer = Callable[[], TofFrame | Awaitable[TofFrame]]
+"""`() -> TofFrame` of the scene as it is now; the driver stamps the capture time.
+
+A renderer may return an awaitable of the frame instead (a render running in a worker thread,
+so that the event loop keeps serving meanwhile); the camera awaits it.
+"""
 
 
 class MockTofConfig(BaseModel):
@@ -41,7 +45,8 @@ class MockTof(MockDevice):
     Args:
         config: Exposure and fault knobs; defaults to `MockTofConfig()`.
         clock: Shared simulated clock; defaults to real time.
-        frame_renderer: Renders one frame; defaults to a flat grey table at 0.7 m.
+        frame_renderer: Renders one frame (see `FrameRenderer`); defaults to a flat grey
+            table at 0.7 m.
         device: Name for errors and logs.
     """
 
@@ -70,7 +75,8 @@ class MockTof(MockDevice):
         call = await self._begin("capture", timeout)
         start = self.clock.now()
         await self.clock.sleep(self.config.exposure)
-        frame = self._render()
+        rendered = self._render()
+        frame = rendered if isinstance(rendered, TofFrame) else await rendered
         return dataclasses.replace(
             frame,
             depth=self._faults.corrupt(call, frame.depth),

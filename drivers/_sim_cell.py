@@ -57,18 +57,32 @@ refused, as on the paper's cell, whose arm could only push near its base. The ra
 reach along y only.
 
 Timing: the arm's executed path reaches the physics as the move runs (at the arm's 20 ms
-checks of simulated time); the physics steps synchronously inside those checks. The rail is
-assumed still while the gripper is down (the cycle pushes with the rail stopped).
+checks of simulated time), and the arm's next check waits until the physics has taken it in.
+The rail is assumed still while the gripper is down (the cycle pushes with the rail stopped).
+
+Threads: everything that touches the physics world (line, dark and ToF renders, the gripper's
+physics, a new pile) runs on one worker thread of the cell, in the order it was asked for, so
+the event loop keeps serving meanwhile and the pybullet client, which is not thread-safe, is
+only ever used from that thread. The device state a render depends on (lamp, rail, flange) is
+read on the loop when the render is asked for. The clock is held while a job runs, so the
+work takes no simulated time, as it did when it ran on the loop: the drivers produce the same
+lines, frames and pile, bit for bit. Other code that reads the world (ground truth) goes through
+`SimulatedCell.run_in_world`. pybullet keeps the GIL during each call, so the loop still waits
+for the longest single call (a batch of rays, a physics step), not for a whole render.
 """
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import logging
 import math
+import threading
+from collections.abc import Callable
 from contextlib import AsyncExitStack
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Protocol, Self, runtime_checkable
+from typing import Protocol, Self, TypeVar, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -106,6 +120,7 @@ __all__ = ["CellFollower", "CellGeometry", "ScanPose", "SimulatedCell"]
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
+T = TypeVar("T")
 
 _KINDS: tuple[DeviceKind, ...] = ("lamp", "rail", "pushbroom", "tof", "arm")
 
@@ -280,6 +295,73 @@ class CellGeometry:
         return rail, self.base_T_tool_for_camera(look_down_pose(DEFAULT_TOF_POSITION), rail)
 
 
+class _WorldThread:
+    """The one thread that runs a cell's physics work, jobs in the order they are asked for.
+
+    Calling it from the event loop (an `Offload`) holds `clock` until the job is done, so the
+    job takes no simulated time; `run_sync` serves callers off the loop.
+    """
+
+    def __init__(self, clock: SimClock) -> None:
+        self._clock = clock
+        self._ident: int | None = None
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="sim-world", initializer=self._started
+        )
+
+    def _started(self) -> None:
+        self._ident = threading.get_ident()
+
+    def __call__(self, work: Callable[[], T], /) -> asyncio.Future[T]:
+        loop = asyncio.get_running_loop()
+        clock = self._clock
+        result: asyncio.Future[T] = loop.create_future()
+        clock.hold()
+        try:
+            job = self._executor.submit(work)
+        except BaseException:
+            clock.release()
+            raise
+
+        def finish(job: concurrent.futures.Future[T]) -> None:
+            # One loop callback hands over the result and then releases the clock, so the
+            # waiter is woken before time may jump. (Two callbacks from the worker would not
+            # do: the loop could take the GIL between them and run time on meanwhile.)
+            try:
+                if job.cancelled():
+                    result.cancel()
+                elif (exc := job.exception()) is not None:
+                    if result.done():  # the waiter left: the failure is not lost
+                        logger.error("a simulation job failed", exc_info=exc)
+                    else:
+                        result.set_exception(exc)
+                elif not result.done():
+                    result.set_result(job.result())
+            finally:
+                clock.release()
+
+        def done(job: concurrent.futures.Future[T]) -> None:
+            try:
+                loop.call_soon_threadsafe(finish, job)
+            except RuntimeError:
+                pass  # the loop is closed: nothing waits on the result or the clock
+
+        job.add_done_callback(done)
+        # A waiter that gives up cancels a job that has not started (its hold ends with it).
+        result.add_done_callback(lambda r: job.cancel() if r.cancelled() else None)
+        return result
+
+    def run_sync(self, work: Callable[[], T]) -> T:
+        """Run `work` on the thread and wait for it (from the thread itself: run it now)."""
+        if threading.get_ident() == self._ident:
+            return work()
+        return self._executor.submit(work).result()
+
+    def close(self) -> None:
+        """Finish the jobs asked for and end the thread (idempotent)."""
+        self._executor.shutdown(wait=True)
+
+
 class SimulatedCell:
     """One simulated workcell: a pile, a clock and the five mocks wired together.
 
@@ -332,6 +414,7 @@ class SimulatedCell:
         """Joints of the ToF home pose (cameras 0.7 m above the table, looking down), rad."""
         self.world = PileWorld(scenario, seed)
         self.clock = SimClock(time_scale)
+        self._worker = _WorldThread(self.clock)
         self.sensor = PushbroomSensor(DEFAULT_LINE_INTRINSICS)
         self._line_rng = np.random.default_rng([seed, 2])
         self._tof_rng = np.random.default_rng([seed, 1])
@@ -359,8 +442,7 @@ class SimulatedCell:
             rail=follow.rail if follow is not None else self.rail,
             clock=self.clock,
             line_renderer=self._render_line,
-            # The sensor's own dark frames: its fixed pattern, as the raw lines carry it.
-            dark_renderer=lambda n: self.sensor.dark_lines(n, self._line_rng),
+            dark_renderer=self._render_dark,
         )
         self.tof = MockTof(
             MockTofConfig(faults=faults.get("tof", FaultConfig())),
@@ -375,6 +457,7 @@ class SimulatedCell:
             ),
             clock=self.clock,
             motion_observer=self._on_arm_motion,
+            offload=self._worker,
         )
         self._stack: AsyncExitStack | None = None
 
@@ -389,7 +472,7 @@ class SimulatedCell:
                 await stack.enter_async_context(device)
         except BaseException:
             await stack.aclose()
-            self.world.close()
+            self.close()
             raise
         self._stack = stack
         return self
@@ -400,28 +483,56 @@ class SimulatedCell:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        """Leave the devices (arm first) and close the physics world."""
+        """Leave the devices (arm first), finish the world's jobs and close the world."""
         stack, self._stack = self._stack, None
         try:
             if stack is not None:
                 await stack.__aexit__(exc_type, exc, tb)
         finally:
-            self.world.close()
+            self.close()
 
     def close(self) -> None:
-        """Close the physics world of a cell that was never entered (idempotent)."""
-        self.world.close()
+        """Finish the world's pending jobs and close it (idempotent).
+
+        For a cell that was never entered; `async with` closes it on exit. It waits for a
+        render in progress, so call it with the devices idle.
+        """
+        try:
+            self._worker.run_sync(lambda: self.world.close())
+        except RuntimeError:
+            self.world.close()  # the thread has already ended: nothing else uses the world
+        self._worker.close()
+
+    def run_in_world(self, work: Callable[[], T], /) -> asyncio.Future[T]:
+        """Run `work` on the cell's world thread, after the jobs already asked for.
+
+        The way for code outside the cell (ground truth, ray casts) to read the physics world
+        from the event loop: the pybullet client is only ever used from that thread, and the
+        work takes no simulated time. Call it on the event loop's thread.
+
+        Returns:
+            A future of `work()`'s result.
+
+        Raises:
+            RuntimeError: If the cell is closed.
+        """
+        return self._worker(work)
 
     def load_scenario(self, scenario: str, seed: int) -> None:
         """Replace the pile with a freshly settled one of `scenario` and `seed`.
 
         The devices keep their state (the arm where it is, the rail homed or not, the lamp
         warm): this is putting a new pile on the table, not a new cell. Call it with the
-        devices idle.
+        devices idle. It runs on the cell's world thread, after any job already asked for,
+        and blocks until the pile has settled (about a second): call it from a worker thread
+        (`asyncio.to_thread`), not from the event loop.
 
         Raises:
             KeyError: Unknown scenario.
         """
+        self._worker.run_sync(lambda: self._load(scenario, seed))
+
+    def _load(self, scenario: str, seed: int) -> None:
         world = PileWorld(scenario, seed)
         old, self.world = self.world, world
         old.close()
@@ -469,7 +580,12 @@ class SimulatedCell:
 
     # -- renderers ---------------------------------------------------------------------------
 
-    def _render_line(self, rail_position: float, timestamp: float) -> npt.NDArray[np.uint16]:
+    # Each renderer reads the device state on the event loop, now, and renders on the world
+    # thread; the world and the noise generators are looked up there, as `_load` replaces them.
+
+    def _render_line(
+        self, rail_position: float, timestamp: float
+    ) -> asyncio.Future[npt.NDArray[np.uint16]]:
         # The pushbroom calls this at the end of the exposure with its mid-exposure rail
         # position; the arm holds still during a pass and the lamp's state half an exposure
         # later differs by ~1e-4 of its warm-up, so both are read as they are now.
@@ -477,31 +593,47 @@ class SimulatedCell:
         state = self._follow.lamp_state() if self._follow is not None else self.lamp.state
         pose = self.geometry.world_T_camera(rail_position, self._flange())
         warm = state.warm_fraction if state.on else -1.0  # negative: lamp off, dark counts
-        return render_line(self.world, pose, self.sensor, warm_fraction=warm, rng=self._line_rng)
+        return self._worker(
+            lambda: render_line(
+                self.world, pose, self.sensor, warm_fraction=warm, rng=self._line_rng
+            )
+        )
 
-    def _render_frame(self) -> TofFrame:
+    def _render_dark(self, n_lines: int) -> asyncio.Future[npt.NDArray[np.uint16]]:
+        # The sensor's own dark frames: its fixed pattern, as the raw lines carry it.
+        return self._worker(lambda: self.sensor.dark_lines(n_lines, self._line_rng))
+
+    def _render_frame(self) -> asyncio.Future[TofFrame]:
         state = self._follow.lamp_state() if self._follow is not None else self.lamp.state
         pose = self.world_T_camera()
         # The simulation has no lamp-off colour model; with the lamp off the room lights stand
         # in, at the nominal white balance.
         warm = state.warm_fraction if state.on else 1.0
-        frame = render_tof(
-            self.world, DEFAULT_TOF_INTRINSICS, pose, warm_fraction=warm, rng=self._tof_rng
-        )
-        depth = np.where(frame.depth > 0, frame.depth, np.nan).astype(np.float32)
-        return TofFrame(
-            rgb=frame.rgb,
-            depth=depth,
-            intrinsics=frame.intrinsics,
-            world_T_camera=pose,
-            timestamp=0.0,
-        )
+
+        def render() -> TofFrame:
+            frame = render_tof(
+                self.world, DEFAULT_TOF_INTRINSICS, pose, warm_fraction=warm, rng=self._tof_rng
+            )
+            depth = np.where(frame.depth > 0, frame.depth, np.nan).astype(np.float32)
+            return TofFrame(
+                rgb=frame.rgb,
+                depth=depth,
+                intrinsics=frame.intrinsics,
+                world_T_camera=pose,
+                timestamp=0.0,
+            )
+
+        return self._worker(render)
 
     # -- the arm in the physics ---------------------------------------------------------------
 
-    def _on_arm_motion(self, times: FloatArray, joints: FloatArray) -> None:
-        """Drive the gripper through the physics along the part of the path below contact."""
+    def _on_arm_motion(self, times: FloatArray, joints: FloatArray) -> asyncio.Future[None]:
+        """Drive the gripper through the physics, on the world thread (the arm waits for it)."""
         world_T_base = self.geometry.world_T_base(self.rail.position)
+        return self._worker(lambda: self._follow_path(world_T_base, times, joints))
+
+    def _follow_path(self, world_T_base: FloatArray, times: FloatArray, joints: FloatArray) -> None:
+        """Drive the gripper through the physics along the part of the path below contact."""
         tool_T_tip = self.geometry.tool_T_tip
         contact = self.geometry.mat_top + self.geometry.contact_height
 

@@ -71,3 +71,98 @@ async def test_a_time_scale_of_ten_runs_simulated_time_ten_times_faster():
 async def test_sleep_refuses_a_negative_duration():
     with pytest.raises(ValueError, match="dt"):
         await SimClock(0.0).sleep(-1.0)
+
+
+async def test_a_hold_keeps_virtual_time_still_until_it_is_released():
+    clock = SimClock(0.0)
+    sleeper = asyncio.create_task(clock.sleep(1.0))
+    clock.hold()
+    clock.hold()  # holds nest
+    # The loop goes idle, as it does while a render runs in a worker thread.
+    await asyncio.sleep(0.01)
+    clock.release()
+    await asyncio.sleep(0.01)
+    assert clock.now() == 0.0 and not sleeper.done()
+    clock.release()
+    await sleeper
+    assert clock.now() == 1.0
+
+
+def test_release_without_a_hold_raises():
+    with pytest.raises(RuntimeError, match="without a matching hold"):
+        SimClock(0.0).release()
+
+
+async def test_wait_for_sees_a_condition_at_the_simulated_instant_it_comes_true():
+    clock = SimClock(0.0)
+    flag: list[float] = []
+
+    async def set_it() -> None:
+        await clock.sleep(1.0)
+        flag.append(clock.now())
+
+    async def another_device() -> None:
+        await clock.sleep(5.0)
+
+    async with asyncio.TaskGroup() as tasks:
+        tasks.create_task(set_it())
+        tasks.create_task(another_device())
+        assert await clock.wait_for(lambda: bool(flag), 10.0, poll=0.5)
+        # Not at the next sleeper's deadline (5 s), nor at a poll instant.
+        assert clock.now() == 1.0
+
+
+async def test_wait_for_at_scale_zero_times_out_without_moving_time():
+    clock = SimClock(0.0, start=3.0)
+    assert not await clock.wait_for(lambda: False, 0.05, poll=1.0)
+    assert clock.now() == 3.0
+
+
+async def test_wait_for_at_scale_zero_sees_a_change_no_clock_activity_reports():
+    # A readback that another process updates: nothing sleeps on the clock meanwhile.
+    clock = SimClock(0.0)
+    flag: list[bool] = []
+    asyncio.get_running_loop().call_later(0.02, flag.append, True)
+    assert await clock.wait_for(lambda: bool(flag), 5.0, poll=1.0)
+
+
+async def test_wait_for_polls_simulated_time_when_scaled():
+    clock = SimClock(1000.0)
+    flag: list[bool] = []
+
+    async def set_it() -> None:
+        await clock.sleep(1.0)
+        flag.append(True)
+
+    async with asyncio.TaskGroup() as tasks:
+        tasks.create_task(set_it())
+        assert await clock.wait_for(lambda: bool(flag), 100.0, poll=0.1)
+    assert not await clock.wait_for(lambda: False, 0.5, poll=0.1)
+
+
+async def test_wait_for_raises_what_its_condition_raises():
+    clock = SimClock(0.0)
+
+    def broken() -> bool:
+        raise KeyError("readback")
+
+    with pytest.raises(KeyError):
+        await clock.wait_for(broken, 1.0, poll=0.1)
+    sleeper = asyncio.create_task(clock.sleep(1.0))
+    calls: list[int] = []
+
+    def broken_later() -> bool:
+        calls.append(1)
+        if len(calls) > 1:
+            raise KeyError("readback")
+        return False
+
+    with pytest.raises(KeyError):
+        await clock.wait_for(broken_later, 1.0, poll=0.1)
+    await sleeper
+
+
+@pytest.mark.parametrize(("wait", "poll"), [(0.0, 1.0), (math.inf, 1.0), (1.0, math.nan)])
+async def test_wait_for_refuses_a_bad_timeout_or_poll(wait, poll):
+    with pytest.raises(ValueError, match="wait_for needs"):
+        await SimClock(0.0).wait_for(lambda: True, wait, poll=poll)

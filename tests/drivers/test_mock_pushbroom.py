@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 
 import numpy as np
 import pytest
@@ -51,10 +52,56 @@ async def test_pushbroom_waits_for_the_rail_and_times_out_if_it_never_moves(cloc
     rail = MockRail(clock=clock)
     async with rail, MockPushbroom(rail=rail, clock=clock) as camera:
         start = clock.now()
-        with pytest.raises(DriverTimeoutError):
-            async for _ in camera.lines(timeout=2.0):
+        with pytest.raises(DriverTimeoutError, match="did not start moving"):
+            async for _ in camera.lines(timeout=0.2):
                 pass
-        assert clock.now() - start == pytest.approx(2.0, abs=0.07)
+        # At scale 0 the wait is for someone else's command: it does not drive virtual time
+        # (the timeout counts wall seconds there).
+        assert clock.now() == start
+
+
+async def test_pushbroom_waits_in_simulated_time_when_the_clock_is_scaled():
+    from clutterscope.drivers import SimClock
+
+    clock = SimClock(1000.0)
+    rail = MockRail(clock=clock)
+    async with rail, MockPushbroom(rail=rail, clock=clock) as camera:
+        start = clock.now()
+        with pytest.raises(DriverTimeoutError):
+            async for _ in camera.lines(timeout=2.0):  # 2 ms of wall time
+                pass
+        assert clock.now() - start >= 2.0
+
+
+async def test_a_rail_command_still_in_flight_does_not_time_the_stream_out(clock):
+    # The soak's spurious "rail did not start moving": the scan asks for the stream and the
+    # rail move together over the bus, and while the move is in flight (wall time, in Zenoh's
+    # threads) virtual time ran on, driven by the camera's own polls and any other device's
+    # sleeps, past the stream's timeout. Here the move waits 50 ms of wall time in a thread
+    # while another device polls the clock, and the camera's timeout is 2 s.
+    rail = MockRail(clock=clock)
+    camera = MockPushbroom(rail=rail, clock=clock)
+    started: list[float] = []
+
+    async def command_over_the_bus() -> None:
+        await asyncio.to_thread(time.sleep, 0.05)
+        started.append(clock.now())
+        await rail.move_to(0.006, 0.01)
+
+    async def another_device() -> None:
+        while not started:
+            await clock.sleep(0.02)
+
+    async with rail, camera:
+        await rail.home()
+        async with asyncio.TaskGroup() as tasks:
+            tasks.create_task(command_over_the_bus())
+            tasks.create_task(another_device())
+            lines = [line async for line in camera.lines(timeout=2.0)]
+    assert len(lines) == pytest.approx(10, abs=1)  # 6 mm at 0.6 mm a line
+    # The camera saw the rail start at the simulated instant it started.
+    assert lines[0].timestamp == pytest.approx(started[0] + 0.03)
+    assert lines[0].rail_position == pytest.approx(0.0003)
 
 
 async def test_sequence_numbers_keep_increasing_across_sweeps(clock):

@@ -273,3 +273,97 @@ async def test_the_dark_reference_carries_the_sensor_fixed_pattern():
     mean = dark.mean(axis=0).ravel()
     pattern = cell.sensor.dark.ravel()
     assert np.corrcoef(mean, pattern)[0, 1] > 0.8
+
+
+@pytest.mark.slow
+async def test_rendering_and_physics_run_on_the_cell_world_thread(monkeypatch):
+    import threading
+
+    import clutterscope.drivers._sim_cell as sim_cell
+    from clutterscope.sim import PileWorld
+
+    threads: dict[str, set[str]] = {}
+
+    def on_thread(name, function):
+        def wrapped(*args, **kwargs):
+            threads.setdefault(name, set()).add(threading.current_thread().name)
+            return function(*args, **kwargs)
+
+        return wrapped
+
+    monkeypatch.setattr(sim_cell, "render_line", on_thread("line", sim_cell.render_line))
+    monkeypatch.setattr(sim_cell, "render_tof", on_thread("tof", sim_cell.render_tof))
+    monkeypatch.setattr(
+        PileWorld, "move_gripper_along", on_thread("physics", PileWorld.move_gripper_along)
+    )
+    async with SimulatedCell("blocks", 0) as cell:
+        geometry = cell.geometry
+        loop_thread = threading.current_thread().name
+        await cell.tof.capture()
+        await sweep(cell, 0.0, -0.003)
+        tip = np.array([0.36, 0.0, geometry.mat_top + 0.01])
+        rail = cell.rail.position
+        above = geometry.base_T_tool_for_tip(tip + [0.0, 0.0, 0.15], rail)
+        await cell.arm.move_joints(cell.joints_for(above), 1.0)
+        await cell.arm.move_line(geometry.base_T_tool_for_tip(tip, rail), 0.1)
+        # The move returns once the physics has taken in its path.
+        assert cell.world.gripper_lowered
+        await cell.arm.move_line(above, 0.1)
+        assert not cell.world.gripper_lowered
+        assert (await cell.run_in_world(threading.current_thread)).name.startswith("sim-world")
+    assert set(threads) == {"line", "tof", "physics"}
+    for name, seen in threads.items():
+        assert len(seen) == 1 and next(iter(seen)).startswith("sim-world"), (name, seen)
+        assert loop_thread not in seen
+    with pytest.raises(RuntimeError):
+        cell.run_in_world(lambda: None)
+
+
+async def cell_outputs(seed: int) -> dict[str, object]:
+    """Everything a short scan and push produce on a fresh cell: lines, frame, pile, times."""
+    async with SimulatedCell("blocks", seed, lamp_time_constant=LAMP_TAU) as cell:
+        geometry = cell.geometry
+        await cell.lamp.ensure_on()
+        dark = await cell.pushbroom.dark_reference(3)
+        await to_scan_pose(cell)
+        lines = await sweep(cell, 0.02, 0.01)
+        rail, home = geometry.tof_home()
+        await cell.rail.move_to(rail, 0.1)
+        await cell.arm.move_joints(cell.joints_for(home), 1.0)
+        frame = await cell.tof.capture()
+        tip = np.array([0.34, 0.0, geometry.mat_top + 0.01])
+        rail = geometry.rail_position_for_base_y(0.0)
+        await cell.rail.move_to(rail, 0.1)
+        above = geometry.base_T_tool_for_tip(tip + [0.0, 0.0, 0.15], rail)
+        await cell.arm.move_joints(cell.joints_for(above), 1.0)
+        await cell.arm.move_line(geometry.base_T_tool_for_tip(tip, rail), 0.1)
+        await cell.arm.move_line(geometry.base_T_tool_for_tip(tip + [0.06, 0.0, 0.0], rail), 0.05)
+        await cell.arm.move_line(geometry.base_T_tool_for_tip(tip + [0.06, 0.0, 0.15], rail), 0.1)
+        return {
+            "dark": dark,
+            "counts": np.stack([line.counts for line in lines]),
+            "lines": [(line.seq, line.timestamp, line.rail_position) for line in lines],
+            "rgb": frame.rgb,
+            "depth": frame.depth,
+            "stamp": frame.timestamp,
+            "poses": cell.world.poses(),
+            "sim_time": cell.world.sim_time,
+            "clock": cell.clock.now(),
+        }
+
+
+@pytest.mark.slow
+async def test_a_seed_gives_the_same_lines_frame_and_pile_bit_for_bit():
+    # The renders and the physics run on a worker thread while the loop goes on: nothing of
+    # that thread's timing may reach what the devices produce.
+    first, second = await cell_outputs(3), await cell_outputs(3)
+    assert first.keys() == second.keys()
+    for key in ("dark", "counts", "rgb", "depth"):
+        np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+    for key in ("lines", "stamp", "sim_time", "clock"):
+        assert first[key] == second[key], key
+    assert first["poses"].keys() == second["poses"].keys()
+    for k, (position, orientation) in first["poses"].items():
+        np.testing.assert_array_equal(position, second["poses"][k][0])
+        np.testing.assert_array_equal(orientation, second["poses"][k][1])
+    assert len(first["lines"]) >= 15
