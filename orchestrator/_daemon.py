@@ -210,7 +210,8 @@ class Daemon:
         embedded = [k for k in DRIVER_KINDS if drivers.entry(k).node == "embedded"]
         mocks = [k for k in embedded if drivers.entry(k).backend == "mock"]
         if mocks:
-            cell = simulated_cell(self.config.simulation)
+            # Building and settling the pile takes seconds: off the loop.
+            cell = await asyncio.to_thread(simulated_cell, self.config.simulation)
             await stack.enter_async_context(cell)
             self.cell = cell
             for kind in mocks:

@@ -13,7 +13,6 @@ costs one extra ray cast per line, so the stages ask for it only when configured
 
 from __future__ import annotations
 
-import asyncio
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -126,11 +125,12 @@ class SimulatedTruth:
             mask = np.isin(ids, sorted(world.anomaly_ids()))
             return ToFTruth(anomaly_mask=mask, object_ids=ids)
 
-        return await asyncio.to_thread(cast)
+        # On the world's own thread: pybullet is used from that thread only.
+        return await self._cell.run_in_world(cast)
 
     async def visible_anomaly_pixels(self) -> int:
         """Anomaly pixels in the ToF home view (`PileWorld.visible_anomaly_pixels`)."""
-        return await asyncio.to_thread(self._cell.world.visible_anomaly_pixels)
+        return await self._cell.run_in_world(lambda: self._cell.world.visible_anomaly_pixels())
 
     async def describe(self) -> dict[str, Any]:
         """``{"scenario": name, "seed": int}`` of the cell's world."""
@@ -169,7 +169,8 @@ class SimulatedTruth:
                 out[start : start + len(block)] = uv
             return out
 
-        return await asyncio.to_thread(cast)
+        # On the world's own thread: pybullet is used from that thread only.
+        return await self._cell.run_in_world(cast)
 
 
 def _pose(value: npt.ArrayLike, name: str) -> FloatArray:
