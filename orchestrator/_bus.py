@@ -22,6 +22,7 @@ reply itself.
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import math
@@ -67,6 +68,23 @@ BINARY = "application/octet-stream"
 T = TypeVar("T")
 
 
+@functools.cache
+def _glibc() -> Any:
+    """The C library through ctypes on Linux, else None (its allocator calls are glibc's)."""
+    import ctypes
+    import ctypes.util
+    import sys
+
+    name = ctypes.util.find_library("c")
+    if not sys.platform.startswith("linux") or name is None:
+        return None
+    try:
+        return ctypes.CDLL(name)
+    except OSError as exc:
+        logger.debug("the C library cannot be loaded: %s", exc)
+        return None
+
+
 def tune_allocator() -> None:
     """Keep freed line-sized buffers in the process heap (glibc only; a no-op elsewhere).
 
@@ -75,19 +93,14 @@ def tune_allocator() -> None:
     per line (benchmarks/bench_line_stream.py). Raising the mmap and trim thresholds keeps
     them in the heap. The daemon and driver-node commands call this at start.
     """
-    import ctypes
-    import ctypes.util
-    import sys
-
-    name = ctypes.util.find_library("c")
-    if not sys.platform.startswith("linux") or name is None:
+    libc = _glibc()
+    if libc is None:
         return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's <malloc.h> parameter numbers
     try:
-        libc = ctypes.CDLL(name)
-        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's <malloc.h> parameter numbers
         libc.mallopt(m_mmap_threshold, 4 << 20)
         libc.mallopt(m_trim_threshold, 256 << 20)
-    except (OSError, AttributeError) as exc:  # not glibc (musl has no mallopt)
+    except AttributeError as exc:  # not glibc (musl has no mallopt)
         logger.debug("mallopt not available: %s", exc)
 
 
@@ -96,22 +109,16 @@ def release_free_memory() -> bool:
 
     With `tune_allocator`'s high trim threshold, and one glibc arena per thread that ever
     allocated, the memory a cycle freed (scan cubes, detector buffers) stays resident: a
-    daemon's RSS would climb for several cycles to the sum of the arenas' peaks, which looks
-    like a leak on a months-long deployment. The daemon calls this when a cycle ends, an idle
-    moment, so a cycle's transient memory is returned and the next cycle starts from the same
-    footprint. Takes milliseconds; call it off the event loop.
+    daemon's RSS would climb for several cycles towards the sum of the arenas' peaks. The
+    daemon calls this when a cycle ends, an idle moment, so a cycle's transient memory is
+    returned. Takes milliseconds; call it off the event loop.
     """
-    import ctypes
-    import ctypes.util
-    import sys
-
-    name = ctypes.util.find_library("c")
-    if not sys.platform.startswith("linux") or name is None:
+    libc = _glibc()
+    if libc is None:
         return False
     try:
-        libc = ctypes.CDLL(name)
         libc.malloc_trim(0)
-    except (OSError, AttributeError) as exc:  # not glibc
+    except AttributeError as exc:  # not glibc
         logger.debug("malloc_trim not available: %s", exc)
         return False
     return True
