@@ -31,7 +31,7 @@ from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Generic, Self, TypeVar
+from typing import Any, Generic, Protocol, Self, TypeVar
 
 import numpy as np
 import zenoh
@@ -234,6 +234,18 @@ class Subscription(Generic[T]):
                 logger.debug("undeclaring a subscription: %s", exc)
 
 
+class TimeHold(Protocol):
+    """A clock whose time can be held still (`clutterscope.drivers.SimClock`)."""
+
+    def hold(self) -> None:
+        """Keep time where it is until the matching `release()`."""
+        ...
+
+    def release(self) -> None:
+        """End one `hold()`."""
+        ...
+
+
 class Bus:
     """One Zenoh session for one cell, used from asyncio.
 
@@ -253,9 +265,23 @@ class Bus:
         self._declared: list[Any] = []
         self._subscriptions: list[Subscription[Any]] = []
         self._used = False
+        self._time_holds: list[TimeHold] = []
 
     def __repr__(self) -> str:
         return f"Bus(cell={self.cell!r}, open={self._session is not None})"
+
+    def hold_time_during_requests(self, clock: TimeHold) -> None:
+        """Hold `clock` while any request of this bus waits for its reply.
+
+        For a simulated cell on virtual time in this process. Its time jumps ahead whenever
+        the event loop is idle, and the loop is idle while a request is on the wire. A rail
+        move and the pushbroom stream that must record it are two requests sent at once: if
+        the move arrives first, the whole sweep can pass in virtual time before the stream
+        starts, and the stream then waits for a rail that has stopped (a failed scan on a
+        loaded machine). A message in flight takes no simulated time; holding the clock
+        says so.
+        """
+        self._time_holds.append(clock)
 
     async def __aenter__(self) -> Self:
         """Open the session."""
@@ -511,7 +537,13 @@ class Bus:
                     out.append((False, err.payload.to_bytes(), str(err.encoding)))
             return out
 
-        replies = await asyncio.to_thread(run)
+        for clock in self._time_holds:
+            clock.hold()
+        try:
+            replies = await asyncio.to_thread(run)
+        finally:
+            for clock in self._time_holds:
+                clock.release()
         traffic.debug("get %s -> %d replies", key, len(replies))
         for ok, data, encoding in replies:
             if ok:

@@ -214,6 +214,8 @@ class Daemon:
             cell = await asyncio.to_thread(simulated_cell, self.config.simulation)
             await stack.enter_async_context(cell)
             self.cell = cell
+            if cell.clock.time_scale == 0:
+                bus.hold_time_during_requests(cell.clock)
             for kind in mocks:
                 device = getattr(cell, kind)
                 node = DriverNode(bus, kind, device, backend="mock", enter=False)

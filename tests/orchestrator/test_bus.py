@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import AsyncIterator
 
 import numpy as np
@@ -15,6 +16,7 @@ from clutterscope.drivers import (
     Lamp,
     Pushbroom,
     Rail,
+    SimClock,
     Tof,
 )
 from clutterscope.drivers.mock import (
@@ -60,6 +62,27 @@ async def test_rpc_reply_error_reply_timeout_and_no_responder_are_told_apart(two
     with pytest.raises(RemoteError) as unknown:
         await client.request("thing", "fly")
     assert unknown.value.code == "unknown_verb"
+
+
+async def test_virtual_time_stands_still_while_a_request_waits_for_its_reply(two_buses):
+    # A rail move and the stream that records it are two requests: virtual time that ran on
+    # while one was on the wire let a whole sweep pass before the stream started.
+    server, client = two_buses
+    clock = SimClock(time_scale=0)
+
+    async def slow(request: Request) -> dict:
+        await asyncio.to_thread(time.sleep, 0.3)  # the loop is idle meanwhile
+        return {"at": clock.now()}
+
+    server.serve("thing", {"slow": slow})
+    await asyncio.sleep(0.2)
+    sweep = asyncio.create_task(clock.sleep(100.0))
+    await asyncio.sleep(0)
+    client.hold_time_during_requests(clock)
+    reply = await client.request("thing", "slow")
+    assert reply == {"at": 0.0} and clock.now() == 0.0 and not sweep.done()
+    await asyncio.wait_for(sweep, 2.0)  # released: time jumps on again
+    assert clock.now() == 100.0
 
 
 async def test_malformed_requests_get_error_replies_and_the_queryable_keeps_serving(two_buses):
