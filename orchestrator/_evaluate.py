@@ -231,6 +231,12 @@ async def evaluate_scenarios(
                             ablation_auc_pr=pr,
                         )
                     )
+                    status = await client.call("status")
+                    if status.get("state") == "FAULTED":
+                        # A failed cycle holds the daemon in FAULTED until `reset`; it is
+                        # reported as failed, and the evaluation goes on with the next one.
+                        # An estop is the operator's to clear, so ESTOPPED ends the run.
+                        await client.call("reset")
     finally:
         stop.set()
         await serving
