@@ -47,6 +47,10 @@ class _Stopped(Exception):  # noqa: N818 -- a control-flow signal, not an error
     """Raised at a safe point when `stop` was asked for."""
 
 
+class StageTimeout(Exception):  # noqa: N818 -- reads as the event it reports
+    """A stage overran `CycleRunner.stage_timeout`."""
+
+
 class Interlock(Exception):  # noqa: N818 -- named for the safety concept
     """A condition that blocks or faults a cycle (lamp not warm, protective stop, node lost)."""
 
@@ -86,6 +90,9 @@ class CycleRunner:
         lamp_policy: What the lamp does when a cycle ends: stay on, go off after a fault,
             or go off after every cycle.
         stop_timeout: Seconds each device's stop may take in the backstop.
+        stage_timeout: Seconds each stage may take, not counting time paused (prepare also
+            gets its lamp warm-up bound, `CycleSettings.warm_timeout`); a stage that overruns
+            it faults the cycle. None: no bound.
         publish: Called with every event (transitions included) to put on the bus.
         liveliness: Returns the names of device nodes that are not alive (an interlock).
         stages: The coroutine of each stage by name (`STAGE_FUNCTIONS`; tests inject their own).
@@ -99,6 +106,7 @@ class CycleRunner:
         run_root: Path,
         lamp_policy: LampPolicy = "keep_on",
         stop_timeout: float = 2.0,
+        stage_timeout: float | None = None,
         publish: Callable[[str, dict[str, Any]], None] = lambda name, payload: None,
         liveliness: Callable[[], list[str]] = list,
         stages: Mapping[str, Callable[[CycleContext], Awaitable[dict[str, Any]]]] | None = None,
@@ -109,6 +117,8 @@ class CycleRunner:
         self.run_root = run_root
         self.lamp_policy = lamp_policy
         self.stop_timeout = stop_timeout
+        self.stage_timeout = stage_timeout
+        self._stage_deadline: asyncio.Timeout | None = None
         self._publish = publish
         self._liveliness = liveliness
         self.machine = StateMachine([self._on_transition])
@@ -273,10 +283,48 @@ class CycleRunner:
             working = self.state
             self.machine.transition(CycleState.PAUSED, f"pause at {where}")
             self._publish("orchestrator.paused", {"at": where})
+            # Time paused does not count against the stage's bound: it is lifted meanwhile.
+            loop = asyncio.get_running_loop()
+            paused_at = loop.time()
+            deadline = self._stage_deadline
+            when = None if deadline is None else deadline.when()
+            if deadline is not None and when is not None:
+                deadline.reschedule(None)
             await self._resume.wait()
+            if deadline is not None and when is not None:
+                deadline.reschedule(loop.time() + max(when - paused_at, 0.0))
             if self._stop_requested:
                 raise _Stopped(where)
             self.machine.transition(working, f"resume at {where}")
+
+    async def _run_stage(self, name: str, ctx: CycleContext) -> dict[str, Any]:
+        """One stage under its bound (`stage_timeout`).
+
+        A stage's own waits are bounded (every device call has a timeout), but a detector or
+        planner plugin is not: one that hangs would hold the cycle, and the cell, for ever.
+
+        Raises:
+            StageTimeout: The stage overran its bound; it was cancelled. Work it handed to a
+                worker thread runs on to its end (Python cannot stop a thread), unseen.
+        """
+        if self.stage_timeout is None:
+            return await self._stages[name](ctx)
+        bound = self.stage_timeout
+        if name == "prepare":
+            bound += ctx.settings.warm_timeout
+        deadline = asyncio.timeout(bound)
+        self._stage_deadline = deadline
+        try:
+            async with deadline:
+                return await self._stages[name](ctx)
+        except TimeoutError:
+            if deadline.expired():
+                raise StageTimeout(
+                    f"stage {name} did not finish within {bound:g} s (timeouts.stage)"
+                ) from None
+            raise
+        finally:
+            self._stage_deadline = None
 
     def _record_commanded(self, device: object) -> None:
         if not any(device is seen for seen in self._commanded):
@@ -304,7 +352,7 @@ class CycleRunner:
                 run.stage_started(name)
                 self._publish(f"cycle.{name}.started", {"run_id": run.run_id})
                 try:
-                    summary = await self._stages[name](ctx)
+                    summary = await self._run_stage(name, ctx)
                 except BaseException as exc:
                     run.stage_failed(name, _describe(exc))
                     raise

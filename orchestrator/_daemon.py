@@ -168,6 +168,7 @@ class Daemon:
                 run_root=self.run_root,
                 lamp_policy=self.config.lamp_policy,
                 stop_timeout=timeouts.stop,
+                stage_timeout=timeouts.stage,
                 publish=self._publish,
                 liveliness=lambda: sorted(k for k, p in self._proxies.items() if not p.alive),
             )

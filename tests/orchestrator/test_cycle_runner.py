@@ -271,6 +271,40 @@ async def test_a_failing_stage_faults_the_cycle_keeps_the_partial_run_and_reset_
     assert runner.state is S.IDLE
 
 
+async def test_a_stage_that_overruns_its_bound_faults_the_cycle_and_stops_motion(
+    make_runner, stages
+):
+    runner = make_runner(stage_timeout=2.0)
+    stages.hold["detect"].clear()  # a detector that never returns
+    run = await runner.start(SPEC)
+    await runner.wait()
+    assert runner.state is S.FAULTED
+    rec = record(run.path)
+    assert rec["status"] == "failed"
+    assert "stage detect did not finish within 2 s" in rec["cause"]
+    assert rec["stages"]["detect"]["status"] == "failed"
+    assert rec["stages"]["scan"]["status"] == "completed"
+    assert not runner.drivers.rail.moving and not runner.drivers.arm.moving
+
+
+async def test_time_paused_does_not_count_against_a_stage_bound(make_runner, stages):
+    runner = make_runner(stage_timeout=2.0)
+    stages.hold["plan"].clear()
+    run = await runner.start(SPEC)
+    await stages.entered["plan"].wait()
+    runner.pause()
+    stages.hold["plan"].set()
+    for _ in range(200):
+        if runner.state is S.PAUSED:
+            break
+        await asyncio.sleep(0.01)
+    assert runner.state is S.PAUSED
+    await asyncio.sleep(2.5)  # longer than the bound, all of it paused
+    runner.resume()
+    await runner.wait()
+    assert record(run.path)["status"] == "succeeded"
+
+
 async def test_a_protective_stop_mid_cycle_trips_the_interlock(make_runner, stages, drivers):
     runner = make_runner()
     stages.hold["detect"].clear()
