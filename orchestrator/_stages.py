@@ -55,8 +55,8 @@ import re
 import shutil
 import time
 import warnings
-from collections.abc import Awaitable, Callable, Iterator
-from contextlib import aclosing, contextmanager
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from contextlib import aclosing, asynccontextmanager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -492,6 +492,23 @@ async def _sweep(
     return record
 
 
+@asynccontextmanager
+async def _line_writer(
+    header: Path, wavelengths: npt.ArrayLike, *, description: str
+) -> AsyncIterator[EnviLineWriter]:
+    """An `EnviLineWriter` closed in a worker thread.
+
+    Closing waits for the writer's thread to drain its queue (up to 90 MB of lines) and
+    fsyncs a pass of ~160 MB: 60-130 ms that kept the daemon's loop from answering `status`
+    in SCANNING (benchmarks/bench_soak.py --loop-debug).
+    """
+    writer = EnviLineWriter(header, wavelengths, description=description)
+    try:
+        yield writer
+    finally:
+        await asyncio.to_thread(writer.close)
+
+
 def _write_rgb(path: Path, rgb: npt.NDArray[np.uint8]) -> None:
     import cv2
 
@@ -553,11 +570,11 @@ async def prepare(ctx: CycleContext) -> dict[str, Any]:
             raise StageError(
                 f"dark reference: shape {dark.shape}, expected {s.reference_lines} lines"
             )
-        with EnviLineWriter(
+        async with _line_writer(
             scan_dir / "dark.hdr", wavelengths, description="dark reference, shutter closed"
         ) as writer:
             writer.write_block(dark)
-        dark_mean = float(dark.mean())
+        dark_mean = float(await asyncio.to_thread(dark.mean))
         del dark
         info["mean_counts"] = dark_mean
 
@@ -598,7 +615,7 @@ async def _white_reference(
     q = _ik(ctx, pose.base_T_tool, ctx.drivers.arm.joints, "the white reference pose")
     await _move_arm(ctx, q)
     await _move_rail(ctx, pose.rail_start)
-    with EnviLineWriter(
+    async with _line_writer(
         header, wavelengths, description="white reference over the Spectralon tile"
     ) as writer:
         record = await _sweep(
@@ -618,7 +635,7 @@ async def _white_reference(
         raise StageError(f"white reference: the sweep over the tile gave {got} lines of {n}")
     if got < n:
         ctx.run.add_event("short_reference", f"white reference: {got} lines of {n} over the tile")
-    mean = _mean_counts(header)
+    mean = await asyncio.to_thread(_mean_counts, header)
     return {
         "lines": got,
         "mean_counts": mean,
@@ -727,13 +744,14 @@ async def _scan_into(ctx: CycleContext, folder: Path, *, stage: str) -> dict[str
                     meta["world_T_camera"], ctx.line_intrinsics, frame.world_T_camera,
                     frame.intrinsics,
                 )  # fmt: skip
-                _save_npy(folder / "truth" / f"pass_{k}_tof_uv.npy", uv)
+                await asyncio.to_thread(_save_npy, folder / "truth" / f"pass_{k}_tof_uv.npy", uv)
                 uv_files.append(
                     {"pass": k, "raw": f"pass_{k}.hdr", "tof_uv": f"pass_{k}_tof_uv.npy"}
                 )
             cameras["pushbroom"]["passes"].append(meta)
             # Rewritten after every pass: a killed run's folder describes the passes it holds.
-            write_json_atomic(folder / "cameras.json", cameras, indent=None)
+            cameras_file = folder / "cameras.json"
+            await asyncio.to_thread(write_json_atomic, cameras_file, cameras, indent=None)
     if want_uv:
         write_json_atomic(folder / "truth" / "index.json", {"passes": uv_files})
     with _operation(ctx, f"{stage}.home"):
@@ -767,7 +785,7 @@ async def _one_pass(
     q = _ik(ctx, pose.base_T_tool, d.arm.joints, f"pass {k}'s scan pose")
     await _move_arm(ctx, q)
     await _move_rail(ctx, pose.rail_start)
-    with EnviLineWriter(
+    async with _line_writer(
         folder / f"pass_{k}.hdr", d.pushbroom.wavelengths, description=f"raw pass {k} ({stage})"
     ) as writer:
         record = await _sweep(
