@@ -314,7 +314,8 @@ class TimeoutsConfig(_Model):
     liveliness_grace: float = Field(default=1.0, gt=0.0)
     """How long a remote driver's liveliness token may be missing before it counts as lost, s."""
     stage: float = Field(default=900.0, gt=0.0)
-    """One cycle stage (prepare, scan, ..., report), s."""
+    """One cycle stage (prepare, scan, ..., report), s, not counting time paused; prepare also
+    gets the lamp warm-up bound. A stage that overruns it is cancelled and faults the cycle."""
 
 
 def _default_drivers() -> DriversConfig:
