@@ -5,9 +5,13 @@ state (the bar: within 100 ms while a detector trains, i.e. in DETECTING).
 
 The daemon runs as its own process (`clutterscope daemon`, the embedded simulated cell), and
 this script is its client over Zenoh, as `clutterscope cycle start --wait` is. After each
-cycle it reads the daemon's resident memory, thread count and open file descriptors from
-/proc, and at the end prints each cycle's figures and the growth from the end of the first
-cycle to the end of the last (the bar: no growth beyond the first cycle's).
+cycle, once the daemon's resident memory has settled (it trims its heap when a cycle ends),
+it reads that memory, split by kind from /proc/PID/smaps (glibc's main heap, its thread-arena
+heaps, other anonymous memory, file-backed), the thread count and the open file descriptors,
+and at the end prints each cycle's figures and the growth from the end of the first cycle to
+the end of the last (the bar: no growth beyond the first cycle's). `--env KEY=VALUE` sets a
+variable in the daemon's environment (e.g. MALLOC_ARENA_MAX=16 restores glibc's own arena
+limit on 2 cores, the allocator before `tune_allocator` limited it).
 
     .venv/bin/python benchmarks/bench_soak.py --cycles 20
     .venv/bin/python benchmarks/bench_soak.py --cycles 20 --set detector=rx   # faster cycles
@@ -49,14 +53,89 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def sample(pid: int) -> dict[str, float]:
+_ARENA_HEAP = 64 << 20
+"""glibc's HEAP_MAX_SIZE on 64-bit: each thread arena's heaps are mappings aligned to it."""
+
+_MAPPING = re.compile(r"^([0-9a-f]+)-([0-9a-f]+) \S+ \S+ \S+ \S+\s*(.*)$")
+
+
+def memory_map(pid: int) -> dict[str, float]:
+    """Resident memory by kind of mapping, from /proc/PID/smaps, in MiB.
+
+    ``heap_mib`` is glibc's main arena (``[heap]``); ``arenas_mib`` its thread arenas' heaps:
+    glibc reserves each as a 64 MiB mapping aligned to 64 MiB, and mprotect/madvise split it
+    into several mappings, so every anonymous mapping inside such a reservation counts.
+    ``anon_mib`` is the rest of the anonymous memory (large mmap'd blocks, thread stacks,
+    other allocators' pools) and ``file_mib`` the file-backed mappings. ``arena_heaps`` counts
+    the reservations.
+    """
+    mappings: list[tuple[int, int, str, float]] = []
+    for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
+        match = _MAPPING.match(line)
+        if match:
+            start, end = int(match.group(1), 16), int(match.group(2), 16)
+            mappings.append((start, end, match.group(3), 0.0))
+        elif line.startswith("Rss:") and mappings:
+            start, end, name, _ = mappings[-1]
+            mappings[-1] = (start, end, name, int(line.split()[1]) / 1024)
+
+    def anonymous(name: str) -> bool:
+        return not name or name.startswith("[anon")
+
+    # An arena heap: anonymous mappings from a 64 MiB boundary, back to back, that end exactly
+    # 64 MiB on (the unused tail is reserved PROT_NONE). Other libraries' aligned blocks don't.
+    heaps: set[int] = set()
+    for i, (start, end, name, _) in enumerate(mappings):
+        if not anonymous(name) or start % _ARENA_HEAP:
+            continue
+        for next_start, next_end, next_name, _ in mappings[i + 1 :]:
+            if end >= start + _ARENA_HEAP or next_start != end or not anonymous(next_name):
+                break
+            end = next_end
+        if end == start + _ARENA_HEAP:
+            heaps.add(start)
+    out = {"heap_mib": 0.0, "arenas_mib": 0.0, "anon_mib": 0.0, "file_mib": 0.0}
+    for start, _, name, rss in mappings:
+        if name == "[heap]":
+            out["heap_mib"] += rss
+        elif anonymous(name) and start - start % _ARENA_HEAP in heaps:
+            out["arenas_mib"] += rss
+        elif anonymous(name) or name.startswith("["):  # [stack], [vdso] ...
+            out["anon_mib"] += rss
+        else:
+            out["file_mib"] += rss
+    return {**out, "arena_heaps": len(heaps)}
+
+
+def settled_sample(pid: int, timeout: float = 10.0) -> dict[str, float]:
+    """`sample` once the daemon's resident memory stops changing (at most `timeout` s).
+
+    The daemon hands a cycle's freed memory back (``malloc_trim``) in a worker thread right
+    after it publishes the cycle's end, so a reading taken the moment the end arrives can
+    still hold the transient: up to ~150 MiB more than a second later, in one baseline cycle.
+    """
+    deadline = time.monotonic() + timeout
+    previous = sample(pid)["rss_mib"]
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        current = sample(pid)["rss_mib"]
+        if abs(current - previous) < 1.0:
+            break
+        previous = current
+    return sample(pid, detail=True)
+
+
+def sample(pid: int, detail: bool = False) -> dict[str, float]:
     status = Path(f"/proc/{pid}/status").read_text().splitlines()
     fields = dict(line.split(":", 1) for line in status if ":" in line)
-    return {
+    row: dict[str, float] = {
         "rss_mib": int(fields["VmRSS"].split()[0]) / 1024,
         "threads": int(fields["Threads"]),
         "fds": len(os.listdir(f"/proc/{pid}/fd")),
     }
+    if detail:
+        row.update(memory_map(pid))
+    return row
 
 
 def parse_settings(items: list[str]) -> dict[str, object]:
@@ -101,7 +180,7 @@ async def soak(
 
     poller = asyncio.create_task(poll())
     try:
-        rows.append({"cycle": 0, "status": "idle", "seconds": 0.0, **sample(pid)})
+        rows.append({"cycle": 0, "status": "idle", "seconds": 0.0, **settled_sample(pid)})
         for k in range(1, cycles + 1):
             events = client.events()
             await asyncio.sleep(0.1)
@@ -117,16 +196,21 @@ async def soak(
                 state = (await client.call("status"))["state"]
                 if state in ("FAULTED", "ESTOPPED"):
                     await client.call("reset")
+            at_end = sample(pid)["rss_mib"]
             row = {
                 "cycle": k,
                 "status": end["event"].split(".")[1],
                 "seconds": seconds,
-                **sample(pid),
+                "rss_at_end_mib": at_end,
+                **await asyncio.to_thread(settled_sample, pid),
             }
             rows.append(row)
             print(
-                f"cycle {k:3d}: {row['status']:9s} {seconds:7.1f} s  RSS {row['rss_mib']:8.1f} "
-                f"MiB  threads {row['threads']:3d}  fds {row['fds']:3d}",
+                f"cycle {k:3d}: {row['status']:9s} {seconds:7.1f} s  RSS {row['rss_mib']:7.1f} "
+                f"MiB (at the end {at_end:.0f}; heap {row['heap_mib']:.0f}, "
+                f"{row['arena_heaps']:.0f} arena heaps {row['arenas_mib']:.0f}, "
+                f"anon {row['anon_mib']:.0f}, file {row['file_mib']:.0f})  "
+                f"threads {row['threads']:3d}  fds {row['fds']:3d}",
                 flush=True,
             )
     finally:
@@ -300,11 +384,24 @@ def main() -> None:
     )
     parser.add_argument("--top", type=int, default=15, help="stall sites to list (--loop-debug)")
     parser.add_argument("--daemon-log", type=Path, help="keep the daemon's log here")
+    parser.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set in the daemon's environment, e.g. MALLOC_ARENA_MAX=2",
+    )
     args = parser.parse_args()
     if args.cycles < 1:
         parser.error("--cycles must be >= 1")
     if args.loop_debug is not None and not args.loop_debug > 0:
         parser.error("--loop-debug needs a threshold > 0 ms")
+    env = dict(os.environ)
+    for item in args.env:
+        key, sep, value = item.partition("=")
+        if not key or not sep:
+            parser.error(f"--env needs KEY=VALUE, got {item!r}")
+        env[key] = value
     port = free_port()
     timeline: list[tuple[float, str]] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -326,7 +423,7 @@ def main() -> None:
             command = [sys.executable, __file__, "--serve-daemon", str(path)]
             command += [str(args.loop_debug), str(report)]
         with open(log_path, "wb") as log:
-            daemon = subprocess.Popen(command, stdout=log, stderr=log)
+            daemon = subprocess.Popen(command, stdout=log, stderr=log, env=env)
             try:
                 rows = asyncio.run(
                     soak(port, args.cycles, parse_settings(args.set), daemon.pid, timeline)
@@ -345,7 +442,11 @@ def main() -> None:
     print(
         f"{'':28s}{'after cycle 1':>16s}{'after cycle ' + str(last['cycle']):>18s}{'growth':>10s}"
     )
-    for key, unit in (("rss_mib", "MiB"), ("threads", ""), ("fds", "")):
+    kinds = ("rss_mib", "heap_mib", "arenas_mib", "anon_mib", "file_mib", "arena_heaps")
+    for key, unit in [(k, "MiB" if k.endswith("_mib") else "") for k in kinds] + [
+        ("threads", ""),
+        ("fds", ""),
+    ]:
         print(
             f"daemon {key + (' (' + unit + ')' if unit else ''):21s}{first[key]:16.1f}"
             f"{last[key]:18.1f}{last[key] - first[key]:+10.1f}"
