@@ -206,7 +206,10 @@ class RadialPushPlanner:
         gripper_width: Width of the closed gripper across the push, m.
         footprint_radius: Radius of the gripper's footprint that must be in open space, m.
         open_space_depth_margin: Height above the table below which a pixel is open space, m.
-        max_start_distance: Farthest the start may slide back from the centroid, m.
+        max_start_distance: Farthest the start may slide back from the centroid, m. The
+            paper gives no bound; 0.30 m (the mat's half width) lets a target at the centre
+            of a 0.2-0.25 m wide pile start from its edge: with 0.20 m, 4 of the 6 targets of
+            blocks seed 0 found no open space in any direction (issue 8).
         max_push_length: With a value, the push's end slides on along the ray beyond
             `push_length`, up to this far from the centroid, until the gripper's footprint
             there is in open space, so the push carries the target out of the clutter; None
@@ -227,7 +230,7 @@ class RadialPushPlanner:
         gripper_width: float = 0.02,
         footprint_radius: float = 0.015,
         open_space_depth_margin: float = 0.005,
-        max_start_distance: float = 0.20,
+        max_start_distance: float = 0.30,
         max_push_length: float | None = 0.20,
     ) -> None:
         self.n_directions = n_directions

@@ -42,6 +42,12 @@ FIRST_OBJECT_ID = 2
 
 #: Thickness of the black mat, m; its top is the working surface.
 MAT_THICKNESS = 0.004
+#: How far the mat's collision box reaches below the table plane, m. Its top stays at
+#: MAT_THICKNESS (what the cameras see). A box only 4 mm thick lets thin pieces (bags, leaves)
+#: pressed into it by the objects dropped on them be pushed out through its underside, and
+#: they stay inside the mat, unseen (4 of the 10 bags of lemons-bags seed 0, a third of the
+#: leaves); a box this deep pushes them back up to its top.
+MAT_COLLISION_DEPTH = 0.02
 #: Mat centre (x, y) and size, m.
 MAT_CENTRE = (0.40, 0.0)
 MAT_SIZE = 0.60
@@ -63,6 +69,15 @@ _CULL_CHUNK = 2048
 _CULL_PAD = 1.5e-3
 _SETTLE_SPEED = 0.004  # m/s: below this every body counts as at rest
 _SETTLE_MAX_TIME = 4.0  # s of simulated time
+#: Objects per wave of the pile's drop, and the physics steps (0.3 s) each wave falls
+#: before the next is spawned above it.
+_WAVE = 8
+_WAVE_STEPS = 72
+#: Solver iterations per step. With pybullet's 50 a pile of 50-80 objects does not converge:
+#: its objects creep on at 2-5 mm/s, a whole layer in one direction, now and then a block
+#: topples, and some piles never pass the settle test within its time limit. Twice as many
+#: iterations stop most of the creep; a step of a pile costs ~1.6x the CPU.
+_SOLVER_ITERATIONS = 100
 #: Half extents of the closed gripper's box, m (2 cm x 2 cm x 6 cm).
 _GRIPPER_HALF = np.array([0.01, 0.01, 0.03])
 #: Force limit of the constraint that drives the gripper, N: stiff enough to push a pile.
@@ -86,10 +101,13 @@ class _Scenario:
     anomalies: tuple[_Group, ...]
     pure: tuple[_Group, ...]
     pile_radius: float
-    # Share of the anomalies dropped first, at the very bottom of the pile; the rest go in
-    # among the first `mixed_depth` of the pure objects.
-    bottom_share: float = 0.5
+    # Share of the anomalies dropped first, at the very bottom of the pile, under every pure
+    # object; the rest go in among the first `mixed_depth` of the pure objects.
+    bottom_share: float = 1.0
     mixed_depth: float = 1.0 / 3.0
+    # Share of `pile_radius` within which the anomalies are dropped: near the centre, where
+    # the pile is deepest and covers them most.
+    anomaly_radius: float = 0.7
 
 
 _SCENARIOS: dict[str, _Scenario] = {
@@ -118,7 +136,10 @@ _SCENARIOS: dict[str, _Scenario] = {
             "Real green leaves (PROSPECT-D) mixed with a few faux plastic leaves.",
             anomalies=(_Group("plastic_leaf", "box", (0.035, 0.018, 0.002), 5, 0.15, 900.0),),
             pure=(_Group("leaf", "box", (0.035, 0.018, 0.002), 36, 0.2, 700.0),),
-            pile_radius=0.12,
+            # Flat leaves make a low pile: a narrower one, with the anomalies close to its
+            # centre, covers them more.
+            pile_radius=0.10,
+            anomaly_radius=0.35,
         ),
         _Scenario(
             "lemons-bags",
@@ -126,9 +147,6 @@ _SCENARIOS: dict[str, _Scenario] = {
             anomalies=(_Group("plastic_bag", "box", (0.035, 0.028, 0.0015), 10, 0.25, 900.0),),
             pure=(_Group("lemon_peel", "ellipsoid", (0.036, 0.028, 0.028), 24, 0.08, 950.0),),
             pile_radius=0.12,
-            # Light bag fragments end up among the fruit rather than all under it.
-            bottom_share=0.3,
-            mixed_depth=0.8,
         ),
         _Scenario(
             "lemons-fakes",
@@ -139,7 +157,10 @@ _SCENARIOS: dict[str, _Scenario] = {
                 _Group("lime_peel", "ellipsoid", (0.028, 0.025, 0.025), 3, 0.08, 950.0),
             ),
             pure=(_Group("lemon_peel", "ellipsoid", (0.036, 0.028, 0.028), 22, 0.08, 950.0),),
-            pile_radius=0.12,
+            # Fruit as big as the anomalies covers them little: a narrower pile, with the
+            # anomalies close to its centre, covers them more.
+            pile_radius=0.10,
+            anomaly_radius=0.35,
         ),
     )
 }
@@ -231,7 +252,9 @@ class PileWorld:
         c = self._client
         c.setGravity(0.0, 0.0, -9.81)
         c.setTimeStep(_TIME_STEP)
-        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
+        c.setPhysicsEngineParameter(
+            deterministicOverlappingPairs=1, numSolverIterations=_SOLVER_ITERATIONS
+        )
         self.sim_time = 0.0
         # Bumped whenever the physics state may change (a step, or the raw client handed out):
         # caches of body bounds here and of shading in the renderer are valid for one revision.
@@ -280,8 +303,11 @@ class PileWorld:
         plane = c.createCollisionShape(pybullet.GEOM_PLANE)
         self.table_body = c.createMultiBody(0, plane, -1, [0, 0, 0])
         half = MAT_SIZE / 2.0
-        mat = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[half, half, MAT_THICKNESS / 2])
-        self.mat_body = c.createMultiBody(0, mat, -1, [*MAT_CENTRE, MAT_THICKNESS / 2])
+        # The collision box runs from MAT_COLLISION_DEPTH below the table plane up to the mat's
+        # top; the table plane hides everything of it below z = 0 from every camera.
+        half_z = (MAT_THICKNESS + MAT_COLLISION_DEPTH) / 2.0
+        mat = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[half, half, half_z])
+        self.mat_body = c.createMultiBody(0, mat, -1, [*MAT_CENTRE, MAT_THICKNESS - half_z])
         tile = c.createCollisionShape(
             pybullet.GEOM_BOX,
             halfExtents=[WHITE_TILE_SIZE[0] / 2, WHITE_TILE_SIZE[1] / 2, WHITE_TILE_THICKNESS / 2],
@@ -376,24 +402,41 @@ class PileWorld:
         for g in spec.pure:
             pure += [(g, False)] * g.count
         queue = [pure[i] for i in rng.permutation(len(pure))]
-        # Some anomalies go to the very bottom, the rest in among the lower pure objects: most
-        # are partly buried, few are fully hidden or fully exposed.
+        # `bottom_share` of the anomalies go to the very bottom, the rest in among the lower
+        # pure objects; close to the centre, under the deepest part of the pile, most are
+        # partly buried, few fully hidden or fully exposed.
         n_bottom = int(round(spec.bottom_share * len(anomalies)))
         depth = max(int(spec.mixed_depth * len(pure)), 1)
         for k in rng.permutation(len(anomalies) - n_bottom):
             queue.insert(int(rng.integers(0, depth)), anomalies[n_bottom + int(k)])
         queue = anomalies[:n_bottom] + queue
-        z = MAT_THICKNESS + 0.03
-        for k, (group, is_anomaly) in enumerate(queue):
-            radius = spec.pile_radius * (0.7 if is_anomaly else 1.0) * np.sqrt(rng.uniform())
-            angle = rng.uniform(0.0, 2.0 * np.pi)
-            xy = np.asarray(PILE_CENTRE) + radius * np.array([np.cos(angle), np.sin(angle)])
-            extent = max(group.size) * (1.0 + group.size_jitter)
-            z += extent
-            self.objects.append(
-                self._spawn(group, np.array([xy[0], xy[1], z]), FIRST_OBJECT_ID + k, is_anomaly)
-            )
-            z += extent + 0.004
+        # Dropped in waves, each from just above the pile's current top and falling for a
+        # moment before the next: one column of all 30-50 objects, each spawned a few
+        # centimetres above the last, drops the last from one to three metres, and they
+        # bounce off the pile and spread over the mat. Dropped from a few centimetres, they
+        # land about where they are dropped, as a pile poured by hand does, and the anomalies
+        # stay under it. With the anomalies all at the bottom as well, the visible anomaly
+        # pixels in the home ToF view went from 38-87 % of those of the anomalies alone to
+        # 7-39 % (lemons-fakes: 41-70 %), seeds 0-2: the paper's piles hide most of them.
+        for start in range(0, len(queue), _WAVE):
+            z = self._pile_top() + 0.01
+            for k in range(start, min(start + _WAVE, len(queue))):
+                group, is_anomaly = queue[k]
+                share = spec.anomaly_radius if is_anomaly else 1.0
+                radius = spec.pile_radius * share * np.sqrt(rng.uniform())
+                angle = rng.uniform(0.0, 2.0 * np.pi)
+                xy = np.asarray(PILE_CENTRE) + radius * np.array([np.cos(angle), np.sin(angle)])
+                extent = max(group.size) * (1.0 + group.size_jitter)
+                z += extent
+                position = np.array([xy[0], xy[1], z])
+                self.objects.append(self._spawn(group, position, FIRST_OBJECT_ID + k, is_anomaly))
+                z += extent + 0.004
+            self.step(_WAVE_STEPS)
+
+    def _pile_top(self) -> float:
+        """Height of the highest point of any pile object (the mat's top if none), m."""
+        c = self._reader()
+        return float(max([MAT_THICKNESS] + [c.getAABB(o.body_id)[1][2] for o in self.objects]))
 
     # -- simulation -----------------------------------------------------------------------
 

@@ -13,6 +13,7 @@ from clutterscope import sim
 from clutterscope.sim import (
     CAMERA_WAVELENGTHS,
     FIRST_OBJECT_ID,
+    MAT_THICKNESS,
     PassPlan,
     PileWorld,
     delta_e,
@@ -77,6 +78,36 @@ def test_anomalies_are_a_visible_minority_and_partly_occluded(
     assert visible < 0.9 * unoccluded
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_pile_is_at_rest_once_built(scenario: str, seed: int) -> None:
+    with PileWorld(scenario, seed) as w:
+        speeds = [np.linalg.norm(w.client.getBaseVelocity(o.body_id)[0]) for o in w.objects]
+        settled_after = w.sim_time
+    fastest = max(speeds)
+    print(f"{scenario} seed {seed}: at rest after {settled_after:.1f} s, fastest {fastest:.4f} m/s")
+    # PileWorld's settle test (every object slower than 4 mm/s), met before its time limit.
+    assert fastest < 0.004
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_no_piece_ends_up_inside_the_mat(worlds: dict[str, PileWorld], scenario: str) -> None:
+    w = worlds[scenario]
+    (x0, y0, _), (x1, y1, _) = w.client.getAABB(w.mat_body)
+    poses = w.poses()
+    # A piece resting on the mat has its centre above the mat's top; thin pieces pressed
+    # through a thin collision box end up with it below (leaves and bags did, 4 mm mat).
+    sunk = [
+        (o.material, round(float(poses[o.object_id][0][2]), 4))
+        for o in w.objects
+        if x0 < poses[o.object_id][0][0] < x1
+        and y0 < poses[o.object_id][0][1] < y1
+        and poses[o.object_id][0][2] < MAT_THICKNESS
+    ]
+    assert sunk == []
+
+
 def test_fake_lemon_matches_colour_but_not_nir() -> None:
     lemon = get_material("lemon_peel")
     fake = get_material("fake_lemon").reflectance
@@ -124,9 +155,18 @@ def test_pass_to_tof_mapping_lands_on_the_same_object(worlds: dict[str, PileWorl
     on_object = ids >= FIRST_OBJECT_ID
     assert on_object.mean() > 0.2
     agree = (tof_ids[v[on_object], u[on_object]] == ids[on_object]).mean()
-    print(f"pass -> ToF mapping agrees on {agree:.4f} of object pixels")
-    # Only edge pixels (sub-pixel rounding) and spots the ToF sees occluded may disagree.
-    assert agree > 0.95
+    # Within a pixel: the same object anywhere in the 3 x 3 ToF pixels around the mapped one.
+    padded = np.pad(tof_ids, 1, constant_values=-1)
+    near = np.zeros(int(on_object.sum()), dtype=bool)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            near |= padded[v[on_object] + 1 + dv, u[on_object] + 1 + du] == ids[on_object]
+    print(f"pass -> ToF: {agree:.4f} of object pixels agree, {near.mean():.4f} within 1 px")
+    # Only edge pixels (sub-pixel rounding) and spots the ToF sees occluded may disagree. The
+    # close-packed fruit of this pile leaves many of both: 0.922 agree, 0.959 within a pixel
+    # (seed 0). A mapping off by 2 px gives 0.882 and 0.944, by 3 px 0.859 and 0.921.
+    assert agree > 0.90
+    assert near.mean() > 0.95
 
 
 def test_lamp_output_rises_with_warm_up() -> None:
