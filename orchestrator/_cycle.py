@@ -285,14 +285,14 @@ class CycleRunner:
             self._publish("orchestrator.paused", {"at": where})
             # Time paused does not count against the stage's bound: it is lifted meanwhile.
             loop = asyncio.get_running_loop()
-            paused_at = loop.time()
             deadline = self._stage_deadline
-            when = None if deadline is None else deadline.when()
-            if deadline is not None and when is not None:
+            remaining = None
+            if deadline is not None and (when := deadline.when()) is not None:
+                remaining = max(when - loop.time(), 0.0)
                 deadline.reschedule(None)
             await self._resume.wait()
-            if deadline is not None and when is not None:
-                deadline.reschedule(loop.time() + max(when - paused_at, 0.0))
+            if deadline is not None and remaining is not None:
+                deadline.reschedule(loop.time() + remaining)
             if self._stop_requested:
                 raise _Stopped(where)
             self.machine.transition(working, f"resume at {where}")

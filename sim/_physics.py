@@ -73,10 +73,11 @@ _SETTLE_MAX_TIME = 4.0  # s of simulated time
 #: before the next is spawned above it.
 _WAVE = 8
 _WAVE_STEPS = 72
-#: Solver iterations per step. With pybullet's 50 a pile of 50-80 objects does not converge:
+#: Solver iterations per step. With pybullet's 50 a pile of 50-80 objects did not converge:
 #: its objects creep on at 2-5 mm/s, a whole layer in one direction, now and then a block
-#: topples, and some piles never pass the settle test within its time limit. Twice as many
-#: iterations stop most of the creep; a step of a pile costs ~1.6x the CPU.
+#: topples, and some piles never passed the settle test within its time limit. Twice as many
+#: iterations stop most of the creep; a step of a pile costs ~1.6x the CPU. The piles are
+#: 29-52 objects now; tests/sim checks that every one of them comes to rest.
 _SOLVER_ITERATIONS = 100
 #: Half extents of the closed gripper's box, m (2 cm x 2 cm x 6 cm).
 _GRIPPER_HALF = np.array([0.01, 0.01, 0.03])
