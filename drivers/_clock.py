@@ -11,7 +11,7 @@ thread (rendering, physics), which takes no simulated time and holds the clock w
 on a command still on the bus (`Clock.wait_for`).
 """
 
-# ruff: noqa: ASYNC109 -- a wait's timeout is in this clock's seconds, not asyncio's (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- a wait's timeout is in this clock's seconds, not asyncio's
 
 from __future__ import annotations
 
@@ -109,6 +109,7 @@ class SimClock:
         self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []
         self._order = itertools.count()
         self._jump_pending = False
+        self._settle_rounds = 0
         self._holds = 0
         self._watchers: list[tuple[Callable[[], bool], asyncio.Future[None]]] = []
 
@@ -141,6 +142,26 @@ class SimClock:
         self._schedule_jump(loop)
         # A cancelled sleep cancels its future; the jump skips done futures.
         await future
+
+    def restart(self, start: float = 0.0) -> None:
+        """Set the time back to `start`, as if the clock had just been made.
+
+        For a simulated cell between cycles, so that every cycle runs on the same instants:
+        the floating-point results of `now() - t0` and of a sum of sleeps depend on the size
+        of the times involved, not only on their differences, so a cycle that starts at
+        t = 5000 s does not reproduce, bit for bit, one that starts at t = 0. The devices
+        that stamped times on this clock must restart with it (`MockDevice.restore`).
+
+        A pending `sleep` keeps the time it has left to wait. Call it on the event loop's
+        thread.
+        """
+        shift = float(start) - self.now()
+        self._start = float(start)
+        self._wall_origin = time.monotonic()
+        self._virtual_now = float(start)
+        if self._sleepers:
+            self._sleepers = [(at + shift, n, f) for at, n, f in self._sleepers]
+            heapq.heapify(self._sleepers)
 
     def hold(self) -> None:
         """Keep virtual time where it is until the matching `release()`.
@@ -223,13 +244,20 @@ class SimClock:
             future.cancel()
 
     def _schedule_jump(self, loop: asyncio.AbstractEventLoop) -> None:
+        # Every new sleeper and every release starts the count of quiet iterations afresh.
+        # Counting on from an earlier start could jump in the very iteration in which a task
+        # woken by that release (a line render's result handed back from the world thread)
+        # runs, before it asks for its next sleep: time would then pass that sleep's
+        # deadline, and a camera's next exposure would start late (seen under load).
+        self._settle_rounds = _SETTLE_ROUNDS
         if not self._jump_pending:
             self._jump_pending = True
-            loop.call_soon(self._settle, loop, _SETTLE_ROUNDS)
+            loop.call_soon(self._settle, loop)
 
-    def _settle(self, loop: asyncio.AbstractEventLoop, rounds: int) -> None:
-        if rounds > 0:
-            loop.call_soon(self._settle, loop, rounds - 1)
+    def _settle(self, loop: asyncio.AbstractEventLoop) -> None:
+        if self._settle_rounds > 0:
+            self._settle_rounds -= 1
+            loop.call_soon(self._settle, loop)
             return
         self._jump_pending = False
         if self._notify_watchers():

@@ -148,15 +148,19 @@ class MockArm(MockDevice):
         self.config = config if config is not None else MockArmConfig()
         super().__init__(clock=clock, faults=self.config.faults, device=device)
         self.kinematics = Ur3eKinematics()
+        self._motions = 0  # bumped whenever the running trajectory is replaced or cut short
+        self._observer = motion_observer
+        self._observing: list[asyncio.Future[None]] = []  # pieces the observer still takes in
+        self._offload: Offload = offload if offload is not None else run_inline
+        self._restore()
+
+    def _restore(self) -> None:
         self._trajectory = _Trajectory.still(
             self.clock.now(), np.asarray(self.config.initial_joints, dtype=float)
         )
         self._protective_stop = False
-        self._motions = 0  # bumped whenever the running trajectory is replaced or cut short
-        self._observer = motion_observer
+        self._motions += 1
         self._reported_until = self.clock.now()  # the observer has seen the path up to here
-        self._observing: list[asyncio.Future[None]] = []  # pieces the observer still takes in
-        self._offload: Offload = offload if offload is not None else run_inline
 
     @property
     def joints(self) -> FloatArray:

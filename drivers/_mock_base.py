@@ -88,6 +88,21 @@ class MockDevice:
             self._lifetime = _Lifetime.CLOSED
             self._log.debug("%s disconnected", self.device)
 
+    def restore(self) -> None:
+        """Put the device back in the state it had when it was made, at the clock's time now.
+
+        For a simulated cell between cycles (`SimulatedCell.reset`), after its clock
+        restarted: the carriage back where it started and unreferenced, the arm at its start
+        pose, the lamp off and cold, so that what a cycle measures does not depend on the
+        cycles before it. Call it with the device idle, on the event loop's thread. The
+        lifecycle and the fault knobs' call counts are kept: a fault is due on a call of the
+        device's life, not of a cycle.
+        """
+        self._restore()
+
+    def _restore(self) -> None:
+        """Subclass hook of `restore`: reset the device's own state."""
+
     async def _connect(self) -> None:
         """Subclass hook run on enter."""
 

@@ -63,6 +63,9 @@ class MockLamp(MockDevice):
     ) -> None:
         self.config = config if config is not None else MockLampConfig()
         super().__init__(clock=clock, faults=self.config.faults, device=device)
+        self._restore()
+
+    def _restore(self) -> None:
         self._on = False
         self._fraction_at_switch = self.config.initial_warm_fraction
         self._switched_at = self.clock.now()

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 from collections.abc import AsyncGenerator, Awaitable, Callable
@@ -67,6 +68,11 @@ class MockPushbroomConfig(BaseModel):
         return self
 
 
+# Lines the camera holds for a reader that falls behind (a pass is about 500 lines, 350 kB
+# each): enough for a whole pass, so a loaded machine slows a scan down but loses nothing.
+_FRAME_BUFFER = 1024
+
+
 class MockPushbroom(MockDevice):
     """A pushbroom camera that streams one line per exposure while the rail moves.
 
@@ -111,9 +117,12 @@ class MockPushbroom(MockDevice):
         self._wavelengths = np.linspace(
             self.config.wavelength_min, self.config.wavelength_max, LINE_BANDS
         )
-        self._rng = np.random.default_rng(self.config.seed)
-        self._seq = 0
+        self._seq = 0  # line numbers run on over the device's life, as a camera's counter does
         self._stops = 0  # bumped by stop(); a stream that sees it change ends
+        self._restore()
+
+    def _restore(self) -> None:
+        self._rng = np.random.default_rng(self.config.seed)
 
     @property
     def wavelengths(self) -> npt.NDArray[np.float64]:
@@ -153,26 +162,60 @@ class MockPushbroom(MockDevice):
                 code="timeout",
             )
         self._log.debug("%s streaming from %.6f m", self.device, self._rail.position)
+        # The camera exposes on its own cadence, whoever reads the lines and however slowly:
+        # a producer task sleeps to each exposure's end, so simulated time cannot jump past it
+        # while the reader is busy (a generator suspended at `yield` has no deadline, and
+        # virtual time would run on to the rail's next wake-up, shifting every later line).
+        # The queue is the camera's frame buffer.
+        frames: asyncio.Queue[PushbroomLine | BaseException | None] = asyncio.Queue(_FRAME_BUFFER)
+        producer = asyncio.create_task(self._expose(stops, timeout, frames))
+        try:
+            while (frame := await frames.get()) is not None:
+                if isinstance(frame, BaseException):
+                    raise frame
+                yield frame
+        finally:
+            producer.cancel()
+            await asyncio.gather(producer, return_exceptions=True)
+
+    async def _expose(
+        self,
+        stops: int,
+        timeout: float,
+        frames: asyncio.Queue[PushbroomLine | BaseException | None],
+    ) -> None:
+        """Expose lines while the rail moves, into `frames`; None after the last one."""
         # Exposures end on a fixed cadence, as a camera's line trigger does: a late wake-up
         # (loop jitter, rendering time) shortens the next exposure instead of drifting.
         line_end = self.clock.now()
-        while self._rail.moving and self._stops == stops:
-            call = await self._begin("lines", timeout)
-            t0, p0 = self.clock.now(), self._rail.position
-            line_end = max(line_end + self.config.exposure, t0)
-            await self.clock.sleep(max(0.0, line_end - t0))
-            t1, p1 = self.clock.now(), self._rail.position
-            if self._stops != stops:
-                return
-            timestamp, position = 0.5 * (t0 + t1), 0.5 * (p0 + p1)
-            rendered = self._render(position, timestamp)
-            if not isinstance(rendered, np.ndarray):
-                rendered = await rendered
-            counts = self._faults.corrupt(call, rendered)
-            self._seq += 1
-            yield PushbroomLine(
-                seq=self._seq, timestamp=timestamp, rail_position=position, counts=counts
-            )
+        try:
+            while self._rail.moving and self._stops == stops:
+                call = await self._begin("lines", timeout)
+                t0, p0 = self.clock.now(), self._rail.position
+                line_end = max(line_end + self.config.exposure, t0)
+                await self.clock.sleep(max(0.0, line_end - t0))
+                t1, p1 = self.clock.now(), self._rail.position
+                if self._stops != stops:
+                    break
+                timestamp, position = 0.5 * (t0 + t1), 0.5 * (p0 + p1)
+                rendered = self._render(position, timestamp)
+                if not isinstance(rendered, np.ndarray):
+                    rendered = await rendered
+                counts = self._faults.corrupt(call, rendered)
+                self._seq += 1
+                line = PushbroomLine(
+                    seq=self._seq, timestamp=timestamp, rail_position=position, counts=counts
+                )
+                if frames.full():
+                    # A reader this far behind has lost lines, as on a camera whose buffer
+                    # overflowed; the sequence gap tells it so.
+                    self._log.warning("%s: frame buffer full, line %d lost", self.device, line.seq)
+                    continue
+                frames.put_nowait(line)
+        except Exception as exc:  # the reader raises it, in its place in the stream
+            await frames.put(exc)
+            return
+        await frames.put(None)
 
     async def dark_reference(
         self, n_lines: int = 100, *, timeout: float = DEFAULT_TIMEOUT

@@ -95,10 +95,14 @@ class MockRail(MockDevice):
     ) -> None:
         self.config = config if config is not None else MockRailConfig()
         super().__init__(clock=clock, faults=self.config.faults, device=device)
+        self._moves = 0  # identifies the current segment; a waiter whose id changed was overridden
+        self._restore()
+
+    def _restore(self) -> None:
         start = self.config.initial_position
         self._segment = _Segment(self.clock.now(), start, start, 1.0)
         self._homed = False
-        self._moves = 0  # identifies the current segment; a waiter whose id changed was overridden
+        self._moves += 1
 
     @property
     def position(self) -> float:

@@ -416,8 +416,7 @@ class SimulatedCell:
         self.clock = SimClock(time_scale)
         self._worker = _WorldThread(self.clock)
         self.sensor = PushbroomSensor(DEFAULT_LINE_INTRINSICS)
-        self._line_rng = np.random.default_rng([seed, 2])
-        self._tof_rng = np.random.default_rng([seed, 1])
+        self._noise_seed = seed
         dark = float(self.sensor.dark.mean())
         self.lamp = MockLamp(
             MockLampConfig(
@@ -532,12 +531,33 @@ class SimulatedCell:
         """
         self._worker.run_sync(lambda: self._load(scenario, seed))
 
+    async def reset(self, scenario: str, seed: int) -> None:
+        """Start over: a fresh pile of `scenario` and `seed`, and the cell as it was made.
+
+        What a cycle on the simulated cell measures then depends only on its scenario, seed
+        and settings, not on the cycles before it: the clock restarts at 0 (floating-point
+        times are not shift-invariant), the carriage is back at the ToF home's rail position
+        and unreferenced, the arm at `home_joints`, the lamp off and cold, and the sensor
+        noise restarts from the seed. A real cell keeps a warm lamp and an arm where the last
+        cycle left it; a simulation that did the same would make every figure depend on the
+        run's history (issue: a warm lamp changed the white reference and every line).
+
+        Call it on the event loop with the devices idle; the new pile is built on the world
+        thread (about a second), after any job already asked for.
+
+        Raises:
+            KeyError: Unknown scenario.
+        """
+        await self._worker(lambda: self._load(scenario, seed))
+        self.clock.restart()
+        for device in (self.lamp, self.rail, self.pushbroom, self.tof, self.arm):
+            device.restore()
+
     def _load(self, scenario: str, seed: int) -> None:
         world = PileWorld(scenario, seed)
         old, self.world = self.world, world
         old.close()
-        self._line_rng = np.random.default_rng([seed, 2])
-        self._tof_rng = np.random.default_rng([seed, 1])
+        self._noise_seed = seed
 
     # -- poses ------------------------------------------------------------------------------
 
@@ -581,7 +601,16 @@ class SimulatedCell:
     # -- renderers ---------------------------------------------------------------------------
 
     # Each renderer reads the device state on the event loop, now, and renders on the world
-    # thread; the world and the noise generators are looked up there, as `_load` replaces them.
+    # thread; the world is looked up there, as `_load` replaces it.
+    #
+    # Each exposure draws its noise from a generator of its own, seeded by the pile's seed, the
+    # stream and the simulated instant, not from one generator per stream: how many lines a
+    # camera renders after the orchestrator has all it wants (a white reference closes the
+    # stream while the carriage still runs) depends on when the stop arrives over the bus, and
+    # with a shared generator every later line of the cycle would carry different noise.
+
+    def _noise(self, stream: int, at: float) -> np.random.Generator:
+        return np.random.default_rng([self._noise_seed, stream, round(max(at, 0.0) * 1e6)])
 
     def _render_line(
         self, rail_position: float, timestamp: float
@@ -589,19 +618,19 @@ class SimulatedCell:
         # The pushbroom calls this at the end of the exposure with its mid-exposure rail
         # position; the arm holds still during a pass and the lamp's state half an exposure
         # later differs by ~1e-4 of its warm-up, so both are read as they are now.
-        del timestamp
         state = self._follow.lamp_state() if self._follow is not None else self.lamp.state
         pose = self.geometry.world_T_camera(rail_position, self._flange())
         warm = state.warm_fraction if state.on else -1.0  # negative: lamp off, dark counts
         return self._worker(
             lambda: render_line(
-                self.world, pose, self.sensor, warm_fraction=warm, rng=self._line_rng
+                self.world, pose, self.sensor, warm_fraction=warm, rng=self._noise(2, timestamp)
             )
         )
 
     def _render_dark(self, n_lines: int) -> asyncio.Future[npt.NDArray[np.uint16]]:
         # The sensor's own dark frames: its fixed pattern, as the raw lines carry it.
-        return self._worker(lambda: self.sensor.dark_lines(n_lines, self._line_rng))
+        rng = self._noise(3, self.clock.now())
+        return self._worker(lambda: self.sensor.dark_lines(n_lines, rng))
 
     def _render_frame(self) -> asyncio.Future[TofFrame]:
         state = self._follow.lamp_state() if self._follow is not None else self.lamp.state
@@ -609,10 +638,11 @@ class SimulatedCell:
         # The simulation has no lamp-off colour model; with the lamp off the room lights stand
         # in, at the nominal white balance.
         warm = state.warm_fraction if state.on else 1.0
+        rng = self._noise(1, self.clock.now())
 
         def render() -> TofFrame:
             frame = render_tof(
-                self.world, DEFAULT_TOF_INTRINSICS, pose, warm_fraction=warm, rng=self._tof_rng
+                self.world, DEFAULT_TOF_INTRINSICS, pose, warm_fraction=warm, rng=rng
             )
             depth = np.where(frame.depth > 0, frame.depth, np.nan).astype(np.float32)
             return TofFrame(

@@ -141,6 +141,8 @@ class Daemon:
         self._state_pub: Any = None
         self._interrupted: list[str] = []
         self._background: set[asyncio.Task[Any]] = set()
+        self._cell_nodes: list[DriverNode] = []  # the embedded simulated cell's five nodes
+        self._starting = asyncio.Lock()  # one `start` (and its fresh pile) at a time
 
     @property
     def run_root(self) -> Path:
@@ -221,6 +223,7 @@ class Daemon:
                 device = getattr(cell, kind)
                 node = DriverNode(bus, kind, device, backend="mock", enter=False)
                 await stack.enter_async_context(node)
+                self._cell_nodes.append(node)
             serve_truth(bus, SimulatedTruth(cell), load_scenario=self._load_scenario)
         for kind in embedded:
             entry = drivers.entry(kind)
@@ -236,9 +239,27 @@ class Daemon:
             )
 
     async def _load_scenario(self, scenario: str, seed: int) -> None:
-        if self.runner is not None and self.runner.busy:
+        if (self.runner is not None and self.runner.busy) or self._starting.locked():
             raise RpcError("busy", "a cycle is running; a new pile waits for it to end")
-        await asyncio.to_thread(self.cell.load_scenario, scenario, seed)
+        async with self._starting:
+            await self._reset_cell(scenario, seed)
+
+    async def _reset_cell(self, scenario: str, seed: int) -> None:
+        """A fresh pile on the embedded simulated cell, and the cell as it was made.
+
+        The proxies read the nodes' new state before the cycle starts: a readback from before
+        the reset (the arm where the last cycle left it) would seed the first IK differently.
+
+        Raises:
+            RpcError: "unknown_scenario".
+        """
+        try:
+            await self.cell.reset(scenario, seed)
+        except KeyError as exc:
+            raise RpcError("unknown_scenario", str(exc.args[0])) from None
+        for node in self._cell_nodes:
+            node.publish_state()
+            await self._proxies[node.name].refresh()
 
     async def _enter_proxies(self, stack: AsyncExitStack, bus: Bus) -> None:
         timeouts = self.config.timeouts
@@ -318,6 +339,12 @@ class Daemon:
 
     async def _start(self, request: Request) -> dict[str, Any]:
         params = parse_params(_Start, request)
+        if self._starting.locked():
+            raise RpcError("not_allowed", "another start is being prepared")
+        async with self._starting:
+            return await self._start_locked(params)
+
+    async def _start_locked(self, params: _Start) -> dict[str, Any]:
         assert self.runner is not None
         if self.runner.busy or self.runner.state.value != "IDLE":
             raise RpcError(
@@ -342,13 +369,12 @@ class Daemon:
         sim = self.config.simulation
         scenario = None
         if self.cell is not None:
-            if params.scenario is not None or params.seed is not None:
-                name = params.scenario or self.cell.world.scenario
-                seed = params.seed if params.seed is not None else sim.seed
-                try:
-                    await asyncio.to_thread(self.cell.load_scenario, name, seed)
-                except KeyError as exc:
-                    raise RpcError("unknown_scenario", str(exc.args[0])) from None
+            # Every cycle on the simulated cell starts from a fresh pile and the cell as it was
+            # made, so that its figures depend on its scenario, seed and settings alone; the
+            # defaults are the configuration's, not whatever pile the last cycle left.
+            name = params.scenario or sim.scenario
+            seed = params.seed if params.seed is not None else sim.seed
+            await self._reset_cell(name, seed)
             scenario = (self.cell.world.scenario, int(self.cell.world.seed))
         elif params.scenario is not None:
             raise RpcError("not_simulated", "--scenario needs the simulated cell (mock drivers)")

@@ -8,11 +8,18 @@ simulation's ground truth, before and after the pushes); Table 2 is the detector
 and PR on the registered scene against the ground-truth mask. `--ablation` also scores each
 cycle's registered scene with the detector trained on the whole cube (paper.md section 8.4),
 offline on the same data, so the comparison is like for like.
+
+Every cycle starts from a fresh pile and the simulated cell as it was made (clock, lamp,
+rail and arm included), so one scenario and seed give the same figures whatever ran before;
+`repeats` runs each scenario and seed several times to measure what variation remains (none,
+on the embedded cell on virtual time; the tables show the spread over repeats beside the
+spread over seeds).
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import statistics
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -65,6 +72,7 @@ class CycleOutcome:
     run_path: str
     ablation_auc_roc: float | None = None
     ablation_auc_pr: float | None = None
+    repeat: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -81,18 +89,50 @@ def _stats(values: Sequence[float | None]) -> tuple[float | None, float | None]:
 
 @dataclass(frozen=True)
 class ScenarioSummary:
-    """Mean and spread (sample standard deviation) over one scenario's seeds."""
+    """Mean and spread (sample standard deviation) over one scenario's seeds and repeats."""
 
     scenario: str
     cycles: list[CycleOutcome] = field(default_factory=list)
 
+    @property
+    def seeds(self) -> list[int]:
+        """The seeds evaluated, in order."""
+        return list(dict.fromkeys(c.seed for c in self.cycles))
+
+    @property
+    def repeats(self) -> int:
+        """Cycles per seed (the most any seed had)."""
+        return max((sum(c.seed == s for c in self.cycles) for s in self.seeds), default=0)
+
+    def per_seed(self, name: str) -> list[float | None]:
+        """A `CycleOutcome` field per seed: the mean over that seed's repeats."""
+        return [
+            _stats([getattr(c, name) for c in self.cycles if c.seed == seed])[0]
+            for seed in self.seeds
+        ]
+
     def stat(self, name: str) -> tuple[float | None, float | None]:
-        """(mean, spread) of a `CycleOutcome` field over the seeds."""
-        return _stats([getattr(c, name) for c in self.cycles])
+        """(mean, spread) over the seeds of a `CycleOutcome` field (each seed's mean)."""
+        return _stats(self.per_seed(name))
+
+    def repeat_spread(self, name: str) -> float | None:
+        """The largest spread of a field over one seed's repeats; None with one repeat each."""
+        if self.repeats < 2:
+            return None
+        spreads = [
+            _stats([getattr(c, name) for c in self.cycles if c.seed == seed])[1]
+            for seed in self.seeds
+        ]
+        present = [s for s in spreads if s is not None]
+        return max(present) if present else None
 
     def to_dict(self) -> dict[str, Any]:
         """The `--json` object of one scenario (the issue's keys, plus spread and per seed)."""
-        out: dict[str, Any] = {"scenario": self.scenario, "seeds": [c.seed for c in self.cycles]}
+        out: dict[str, Any] = {
+            "scenario": self.scenario,
+            "seeds": self.seeds,
+            "repeats": self.repeats,
+        }
         for name in (
             "auc_roc",
             "auc_pr",
@@ -105,6 +145,7 @@ class ScenarioSummary:
             mean, spread = self.stat(name)
             out[name] = mean
             out[f"{name}_spread"] = spread
+            out[f"{name}_repeat_spread"] = self.repeat_spread(name)
         paper_roc, paper_pr = PAPER_TABLE_2.get(self.scenario, (None, None))
         paper_before, paper_after, paper_change = PAPER_TABLE_1.get(
             self.scenario, (None, None, None)
@@ -150,9 +191,10 @@ async def evaluate_scenarios(
     runs: Path,
     settings: dict[str, Any],
     ablation: bool = False,
+    repeats: int = 1,
     on_event: Callable[[str, int, dict[str, Any]], None] = lambda s, seed, event: None,
 ) -> list[CycleOutcome]:
-    """One full cycle per scenario x seed through an embedded daemon.
+    """`repeats` full cycles per scenario x seed through an embedded daemon.
 
     Args:
         scenarios: Scenario names.
@@ -160,11 +202,14 @@ async def evaluate_scenarios(
         runs: The run store folder.
         settings: Cycle settings for every cycle (detector, planner, pushes, ...).
         ablation: Also score each registered scene with ``training="all"``.
+        repeats: Cycles per scenario and seed, one after the other.
         on_event: Called with (scenario, seed, event) for every daemon event of the cycle.
 
     Returns:
         One outcome per cycle, in order.
     """
+    if repeats < 1:
+        raise UserError("--repeats must be at least 1")
     import socket
     import time
 
@@ -190,53 +235,53 @@ async def evaluate_scenarios(
             serving.result()
         client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
         async with DaemonClient(zenoh_config(client_settings), config.cell, timeout=60.0) as client:
-            for scenario in scenarios:
-                for seed in seeds:
-                    events = client.events()
-                    await asyncio.sleep(0.1)
-                    started = time.perf_counter()
-                    reply = await client.call(
-                        "start", {"scenario": scenario, "seed": seed, "settings": settings}
-                    )
+            for scenario, seed, repeat in itertools.product(scenarios, seeds, range(repeats)):
+                events = client.events()
+                await asyncio.sleep(0.1)
+                started = time.perf_counter()
+                reply = await client.call(
+                    "start", {"scenario": scenario, "seed": seed, "settings": settings}
+                )
 
-                    def forward(event: dict[str, Any], s: str = scenario, k: int = seed) -> None:
-                        on_event(s, k, event)
+                def forward(event: dict[str, Any], s: str = scenario, k: int = seed) -> None:
+                    on_event(s, k, event)
 
-                    await client.follow_cycle(reply["run_id"], events, forward)
-                    events.close()
-                    seconds = time.perf_counter() - started
-                    record = (await client.call("run", {"run_id": reply["run_id"]}))["record"]
-                    results = record.get("results", {})
-                    roc = pr = None
-                    if ablation:
-                        on_event(scenario, seed, {"event": "evaluate.ablation.started"})
-                        roc, pr = await asyncio.to_thread(
-                            _ablation, record, Path(reply["path"]), "kmeans-ae"
-                        )
-                    outcomes.append(
-                        CycleOutcome(
-                            scenario=scenario,
-                            seed=seed,
-                            status=str(record.get("status")),
-                            cause=record.get("cause"),
-                            auc_roc=results.get("auc_roc"),
-                            auc_pr=results.get("auc_pr"),
-                            exposed_before_px=results.get("exposed_before_px"),
-                            exposed_after_px=results.get("exposed_after_px"),
-                            exposure_change_pct=results.get("exposure_change_pct"),
-                            pushes_executed=results.get("pushes_executed"),
-                            seconds=seconds,
-                            run_path=str(reply["path"]),
-                            ablation_auc_roc=roc,
-                            ablation_auc_pr=pr,
-                        )
+                await client.follow_cycle(reply["run_id"], events, forward)
+                events.close()
+                seconds = time.perf_counter() - started
+                record = (await client.call("run", {"run_id": reply["run_id"]}))["record"]
+                results = record.get("results", {})
+                roc = pr = None
+                if ablation:
+                    on_event(scenario, seed, {"event": "evaluate.ablation.started"})
+                    roc, pr = await asyncio.to_thread(
+                        _ablation, record, Path(reply["path"]), "kmeans-ae"
                     )
-                    status = await client.call("status")
-                    if status.get("state") == "FAULTED":
-                        # A failed cycle holds the daemon in FAULTED until `reset`; it is
-                        # reported as failed, and the evaluation goes on with the next one.
-                        # An estop is the operator's to clear, so ESTOPPED ends the run.
-                        await client.call("reset")
+                outcomes.append(
+                    CycleOutcome(
+                        scenario=scenario,
+                        seed=seed,
+                        status=str(record.get("status")),
+                        cause=record.get("cause"),
+                        auc_roc=results.get("auc_roc"),
+                        auc_pr=results.get("auc_pr"),
+                        exposed_before_px=results.get("exposed_before_px"),
+                        exposed_after_px=results.get("exposed_after_px"),
+                        exposure_change_pct=results.get("exposure_change_pct"),
+                        pushes_executed=results.get("pushes_executed"),
+                        seconds=seconds,
+                        run_path=str(reply["path"]),
+                        ablation_auc_roc=roc,
+                        ablation_auc_pr=pr,
+                        repeat=repeat,
+                    )
+                )
+                status = await client.call("status")
+                if status.get("state") == "FAULTED":
+                    # A failed cycle holds the daemon in FAULTED until `reset`; it is
+                    # reported as failed, and the evaluation goes on with the next one.
+                    # An estop is the operator's to clear, so ESTOPPED ends the run.
+                    await client.call("reset")
     finally:
         stop.set()
         await serving

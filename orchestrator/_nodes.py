@@ -166,6 +166,18 @@ class DriverNode:
     def __repr__(self) -> str:
         return f"DriverNode({self.name!r}, {self.kind}, backend={self.backend!r})"
 
+    def publish_state(self) -> dict[str, Any]:
+        """Read the device's state now, serve and publish it, and return it.
+
+        For a change that no job reports (a simulated cell's reset puts the arm and the rail
+        back): the queryable answers with it at once, so a proxy that `refresh`es sees it.
+        Call it on the event loop's thread.
+        """
+        self._rail_sample = None  # a velocity across the change would be meaningless
+        self._snapshot = self._state()
+        self._state_pub.put(dumps(self._snapshot))
+        return self._snapshot
+
     async def __aenter__(self) -> Self:
         """Connect the device and start serving."""
         if self._enter_device:

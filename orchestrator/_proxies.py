@@ -161,6 +161,28 @@ class DriverProxy:
             ) from exc
         return self
 
+    async def refresh(self) -> None:
+        """Read the node's state now instead of waiting for its next publication.
+
+        After a change no job reported (a simulated cell's reset), so that the next readback
+        (the arm's joints an IK starts from, the rail's position) is the new state.
+
+        Raises:
+            DriverConnectError: The node does not answer.
+        """
+        self._require("refresh")
+        try:
+            state = await self.bus.get_value(
+                self.bus.key(self.name, "state"), timeout=self.request_timeout
+            )
+        except BusError as exc:
+            raise DriverConnectError(
+                f"the {self.kind} node {self.name!r} did not give its state ({exc})",
+                device=self.device,
+                code="no_responder",
+            ) from exc
+        self._update_state(state)
+
     async def __aexit__(
         self,
         exc_type: type[BaseException] | None,

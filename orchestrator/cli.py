@@ -102,6 +102,12 @@ def _build_parser() -> argparse.ArgumentParser:
         help="full cycles on the simulated cell: 'all' or a comma-separated list of scenarios",
     )
     evaluate.add_argument("--seeds", type=int, default=3, help="seeds per scenario (0..N-1)")
+    evaluate.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="cycles per scenario and seed, to measure run-to-run variation (default 1)",
+    )
     evaluate.add_argument("--planner", default="radial-push", help="planner name")
     evaluate.add_argument(
         "--ablation", action="store_true", help="also the detector without its first stage (8.4)"

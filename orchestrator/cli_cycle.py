@@ -595,6 +595,8 @@ def evaluate_scenarios_command(args: argparse.Namespace) -> int:
         raise UserError(f"unknown scenario(s) {unknown}; choose from {', '.join(known)} or all")
     if args.seeds < 1:
         raise UserError("--seeds must be at least 1")
+    if args.repeats < 1:
+        raise UserError("--repeats must be at least 1")
     settings: dict[str, Any] = {
         "detector": args.detector or "kmeans-ae",
         "detector_params": parse_params(args.param),
@@ -613,7 +615,7 @@ def evaluate_scenarios_command(args: argparse.Namespace) -> int:
         disable=args.json or not sys.stderr.isatty(),
     )
     with progress:
-        task = progress.add_task("starting", total=len(names) * len(seeds))
+        task = progress.add_task("starting", total=len(names) * len(seeds) * args.repeats)
 
         def on_event(scenario: str, seed: int, event: dict[str, Any]) -> None:
             name = str(event.get("event", ""))
@@ -630,6 +632,7 @@ def evaluate_scenarios_command(args: argparse.Namespace) -> int:
                 runs=args.out,
                 settings=settings,
                 ablation=args.ablation,
+                repeats=args.repeats,
                 on_event=on_event,
             )
         )
@@ -656,32 +659,52 @@ def _print_tables(summaries: list[Any], settings: dict[str, Any], *, ablation: b
             return "n/a"
         return f"{format(mean, spec)} ± {format(spread, spec)}"
 
-    seeds = max(len(s.cycles) for s in summaries)
-    one = Table(
-        title=f"Table 1: exposed anomaly pixels, {settings['planner']}, "
-        f"mean ± sd over {seeds} seed(s)"
+    def repeat_sd(summary: Any, name: str, spec: str) -> str:
+        spread = summary.repeat_spread(name)
+        return "n/a" if spread is None else format(spread, spec)
+
+    def each(summary: Any, name: str, spec: str) -> str:
+        values = summary.per_seed(name)
+        return ", ".join("n/a" if v is None else format(v, spec) for v in values)
+
+    seeds = max(len(s.seeds) for s in summaries)
+    repeats = max(s.repeats for s in summaries)
+    over = f"mean ± sd over {seeds} seed(s)" + (
+        f", each the mean of {repeats} repeats" if repeats > 1 else ""
     )
-    for column in ("scenario", "before (px)", "after (px)", "change %", "paper change %"):
+    one = Table(title=f"Table 1: exposed anomaly pixels, {settings['planner']}, {over}")
+    columns = ["scenario", "before (px)", "after (px)", "change %", "paper change %", "per seed"]
+    if repeats > 1:
+        columns.append("repeat sd")
+    for column in columns:
         one.add_column(column, justify="left" if column == "scenario" else "right")
-    two = Table(title=f"Table 2: detection, {settings['detector']}, mean ± sd over {seeds} seed(s)")
+    two = Table(title=f"Table 2: detection, {settings['detector']}, {over}")
     columns = ["scenario", "AUC ROC", "paper", "AUC PR", "paper"]
     if ablation:
         columns += ["ablation ROC", "ablation PR"]
+    if repeats > 1:
+        columns.append("repeat sd ROC")
     for column in columns:
         two.add_column(column, justify="left" if column == "scenario" else "right")
     for s in summaries:
         paper_change = PAPER_TABLE_1.get(s.scenario, (None, None, None))[2]
-        one.add_row(
+        row = [
             s.scenario,
             ms(s, "exposed_before_px", ".0f"),
             ms(s, "exposed_after_px", ".0f"),
             ms(s, "exposure_change_pct", "+.1f"),
             "n/a" if paper_change is None else f"{paper_change:+.1f}",
-        )
+            each(s, "exposure_change_pct", "+.1f"),
+        ]
+        if repeats > 1:
+            row.append(repeat_sd(s, "exposure_change_pct", ".1f"))
+        one.add_row(*row)
         roc, pr = PAPER_TABLE_2.get(s.scenario, (None, None))
         row = [s.scenario, ms(s, "auc_roc", ".4f"), f"{roc}", ms(s, "auc_pr", ".4f"), f"{pr}"]
         if ablation:
             row += [ms(s, "ablation_auc_roc", ".4f"), ms(s, "ablation_auc_pr", ".4f")]
+        if repeats > 1:
+            row.append(repeat_sd(s, "auc_roc", ".2e"))
         two.add_row(*row)
     console = Console()
     console.print(one)

@@ -166,3 +166,50 @@ async def test_wait_for_raises_what_its_condition_raises():
 async def test_wait_for_refuses_a_bad_timeout_or_poll(wait, poll):
     with pytest.raises(ValueError, match="wait_for needs"):
         await SimClock(0.0).wait_for(lambda: True, wait, poll=poll)
+
+
+async def test_a_restarted_virtual_clock_keeps_what_a_sleeper_has_left_to_wait():
+    clock = SimClock(0.0)
+    await clock.sleep(5000.0)
+    woke: list[float] = []
+
+    async def sleeper() -> None:
+        await clock.sleep(2.0)
+        woke.append(clock.now())
+
+    task = asyncio.create_task(sleeper())
+    await asyncio.sleep(0)  # the sleeper registers its deadline, t = 5002
+    clock.restart()
+    assert clock.now() == 0.0
+    await task
+    assert woke == [2.0]
+
+
+@pytest.mark.parametrize("quiet_rounds", range(12))
+async def test_a_task_woken_by_a_release_sleeps_before_virtual_time_jumps(quiet_rounds):
+    # A camera's line render runs with the clock held; the rail's next poll is pending. When
+    # the render's result comes back and the hold ends, the camera must get to ask for its
+    # next exposure's sleep before time jumps to the rail's deadline, however many loop
+    # iterations earlier the rail's sleep started the count.
+    clock = SimClock(0.0)
+    loop = asyncio.get_running_loop()
+    clock.hold()  # the render in progress
+    rail = asyncio.create_task(clock.sleep(0.5))
+    for _ in range(quiet_rounds):
+        await asyncio.sleep(0)
+    rendered: asyncio.Future[None] = loop.create_future()
+
+    def finish() -> None:  # one callback hands over the result, then releases (_WorldThread)
+        rendered.set_result(None)
+        clock.release()
+
+    async def camera() -> float:
+        await rendered
+        await clock.sleep(0.06)
+        return clock.now()
+
+    exposure = asyncio.create_task(camera())
+    await asyncio.sleep(0)
+    loop.call_soon(finish)
+    assert await exposure == 0.06
+    await rail

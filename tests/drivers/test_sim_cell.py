@@ -367,3 +367,40 @@ async def test_a_seed_gives_the_same_lines_frame_and_pile_bit_for_bit():
         np.testing.assert_array_equal(position, second["poses"][k][0])
         np.testing.assert_array_equal(orientation, second["poses"][k][1])
     assert len(first["lines"]) >= 15
+
+
+async def test_a_reset_cell_is_the_cell_as_made_with_a_fresh_pile():
+    async def first_lines(cell: SimulatedCell) -> tuple[np.ndarray, np.ndarray]:
+        await to_scan_pose(cell)
+        await cell.lamp.ensure_on()
+        await cell.lamp.wait_for_warm(timeout=600.0)
+        lines = await sweep(cell, 0.03, 0.024)
+        frame = await cell.tof.capture()
+        return np.stack([line.counts for line in lines]), frame.rgb
+
+    async with SimulatedCell("blocks", 0, lamp_time_constant=LAMP_TAU) as fresh:
+        made = (fresh.clock.now(), fresh.arm.joints, fresh.rail.position, fresh.lamp.state)
+        expected = await first_lines(fresh)
+    async with SimulatedCell("leaves", 1, lamp_time_constant=LAMP_TAU) as cell:
+        await first_lines(cell)  # a warm lamp, a homed rail and an arm away from home
+        await cell.reset("blocks", 0)
+        assert cell.world.scenario == "blocks" and cell.world.seed == 0
+        assert cell.clock.now() == made[0]
+        np.testing.assert_array_equal(cell.arm.joints, made[1])
+        assert cell.rail.position == made[2] and not cell.rail.homed
+        assert cell.lamp.state == made[3]
+        lines, rgb = await first_lines(cell)
+    # The same pile, the same instants and the same noise: the same counts, bit for bit.
+    np.testing.assert_array_equal(lines, expected[0])
+    np.testing.assert_array_equal(rgb, expected[1])
+
+
+async def test_line_noise_does_not_depend_on_how_many_lines_were_rendered_before():
+    async def line_at_end(cell: SimulatedCell, extra_renders: int) -> np.ndarray:
+        for _ in range(extra_renders):  # lines a stream rendered after its reader had enough
+            await cell._render_line(cell.rail.position, cell.clock.now())
+        await cell.clock.sleep(1.0)
+        return await cell._render_line(cell.rail.position, cell.clock.now())
+
+    async with SimulatedCell("blocks", 0) as a, SimulatedCell("blocks", 0) as b:
+        np.testing.assert_array_equal(await line_at_end(a, 0), await line_at_end(b, 3))
