@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.clutterscope-installed
 # The CPU build of torch that this kind of machine keeps on disk; installing it first stops pip
 # from resolving a bare `torch` requirement to a multi-GB CUDA build.
 TORCH  ?= torch==2.13.0
-PACKAGES := orchestrator plugins drivers perception detectors planners sim
+PACKAGES := orchestrator plugins drivers perception detectors planners sim core
 
 .PHONY: all demo test lint format typecheck-view browser clean
 

@@ -3,7 +3,12 @@
 Public API for plugin authors::
 
     from clutterscope.detectors import Scene, BaseDetector, NotFittedError
+
+`Scene`, `CameraIntrinsics`, `SceneError` and `Target` live in `clutterscope.core` (every
+package reads them) and are re-exported here.
 """
+
+from clutterscope.core import CameraIntrinsics, Scene, SceneError, Target
 
 from ._base import BaseDetector, Detector, NotFittedError, detector_parameters
 from ._io import (
@@ -17,9 +22,8 @@ from ._io import (
 )
 from ._kmeans_ae import KMeansAutoencoderDetector
 from ._metrics import DetectionMetrics, detection_metrics
-from ._regions import Priorities, Target, colour_image, normalise_scores, prioritise, superpixels
+from ._regions import Priorities, colour_image, normalise_scores, prioritise, superpixels
 from ._rx import RXDetector, pixel_statistics
-from ._scene import CameraIntrinsics, Scene, SceneError
 
 __all__ = [
     "SCENE_SUFFIXES",

@@ -1,8 +1,8 @@
 """Stage two: a small fully connected autoencoder scoring pixels by reconstruction error.
 
-Paper.md 5.3: B bands -> 20 latent units -> B, ReLU (the width is the caller's choice:
-`kmeans-ae` fits it to the scene by default), trained with mean squared error on the pure
-pixels only, at most 20 epochs with early stopping (patience 5) on a held-out part of
+The paper's section 5.3: B bands -> 20 latent units -> B, ReLU (the width is the caller's
+choice: `kmeans-ae` fits it to the scene by default), trained with mean squared error on the
+pure pixels only, at most 20 epochs with early stopping (patience 5) on a held-out part of
 them; the anomaly score is the mean absolute reconstruction error. Spectra are standardised
 per band with the training pixels' statistics first, so every band counts by its own spread
 (a reconstruction error is then in units of the pure class's standard deviation).

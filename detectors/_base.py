@@ -14,7 +14,7 @@ from typing import Any, ClassVar, Protocol, Self, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from ._scene import Scene
+from clutterscope.core import Scene
 
 __all__ = ["BaseDetector", "Detector", "NotFittedError", "detector_parameters"]
 

@@ -25,7 +25,18 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from ._scene import CameraIntrinsics, Scene, SceneError
+from clutterscope.core import (
+    SCENE_FILES,
+    SCENE_MANIFEST,
+    CameraIntrinsics,
+    FormatError,
+    Scene,
+    SceneError,
+    check_data_size,
+    header_wavelengths,
+    read_scene_manifest,
+    scene_manifest,
+)
 
 __all__ = [
     "SCENE_SUFFIXES",
@@ -38,17 +49,11 @@ __all__ = [
 ]
 
 SCENE_SUFFIXES = (".hdr", ".mat", ".npy")
-SCENE_MANIFEST = "scene.json"
 _ROWS_PER_CHUNK = 64  # rows of a cube touched at once when scanning it for validity
 
 
-class SceneLoadError(SceneError):
-    """A scene or ground-truth file cannot be read; `path` names it."""
-
-    def __init__(self, path: str | os.PathLike[str], message: str) -> None:
-        self.path = Path(path)
-        self.reason = message
-        super().__init__(f"{self.path}: {message}")
+class SceneLoadError(SceneError, FormatError):
+    """A scene or ground-truth file cannot be read; `path` names it (`reason` says why)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,7 +165,7 @@ def save_scene(
         metadata["wavelength"] = [f"{w:.4f}" for w in scene.wavelengths]
         metadata["wavelength units"] = "nm"
     envi.save_image(
-        str(folder / "cube.hdr"),
+        str(folder / SCENE_FILES["cube"]),
         np.ascontiguousarray(scene.cube),
         dtype=np.float32,
         interleave="bil",
@@ -168,25 +173,18 @@ def save_scene(
         metadata=metadata,
         force=True,
     )
-    cv2.imwrite(str(folder / "valid.png"), scene.valid.astype(np.uint8) * 255)
-    files = {"cube": "cube.hdr", "valid": "valid.png"}
+    files = {role: SCENE_FILES[role] for role in ("cube", "valid")}
+    cv2.imwrite(str(folder / files["valid"]), scene.valid.astype(np.uint8) * 255)
     if scene.rgb is not None:
-        cv2.imwrite(str(folder / "rgb.png"), scene.rgb[:, :, ::-1])
-        files["rgb"] = "rgb.png"
+        files["rgb"] = SCENE_FILES["rgb"]
+        cv2.imwrite(str(folder / files["rgb"]), scene.rgb[:, :, ::-1])
     if scene.depth is not None:
-        np.save(folder / "depth.npy", scene.depth)
-        files["depth"] = "depth.npy"
+        files["depth"] = SCENE_FILES["depth"]
+        np.save(folder / files["depth"], scene.depth)
     if truth is not None:
-        cv2.imwrite(str(folder / "truth.png"), truth.astype(np.uint8) * 255)
-        files["truth"] = "truth.png"
-    manifest = {
-        "format": "clutterscope-scene",
-        "version": 1,
-        "name": scene.name,
-        "files": files,
-        "intrinsics": scene.intrinsics.to_dict() if scene.intrinsics else None,
-        "world_T_camera": scene.pose.tolist() if scene.pose is not None else None,
-    }
+        files["truth"] = SCENE_FILES["truth"]
+        cv2.imwrite(str(folder / files["truth"]), truth.astype(np.uint8) * 255)
+    manifest = scene_manifest(scene.name, files, scene.intrinsics, scene.pose)
     (folder / SCENE_MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return folder
 
@@ -195,16 +193,8 @@ def save_scene(
 
 
 def _load_scene_folder(folder: Path) -> LoadedScene:
-    manifest_path = folder / SCENE_MANIFEST
-    if not manifest_path.is_file():
-        raise SceneLoadError(folder, f"a directory, but not a scene folder (no {SCENE_MANIFEST})")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-        files: dict[str, str] = manifest["files"]
-        cube_file = folder / files["cube"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise SceneLoadError(manifest_path, f"malformed scene manifest: {exc}") from exc
-    cube, wavelengths = _read_envi(cube_file)
+    manifest, files = read_scene_manifest(folder, error=SceneLoadError)
+    cube, wavelengths = _read_envi(folder / files["cube"])
     height, width = cube.shape[:2]
     valid = load_truth(folder / files["valid"], (height, width)) if "valid" in files else None
     rgb = None
@@ -285,25 +275,13 @@ def _read_envi(header: Path) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.fl
         raise SceneLoadError(header, f"unreadable ENVI header or data file ({exc})") from exc
     data_file = Path(image.filename)
     expected = int(image.offset) + image.nrows * image.ncols * image.nbands * image.sample_size
-    actual = data_file.stat().st_size
-    if actual < expected:
-        raise SceneLoadError(
-            data_file, f"truncated: the header promises {expected} bytes, the file has {actual}"
-        )
+    check_data_size(data_file, expected, error=SceneLoadError)
     try:
         cube = image.open_memmap(writable=False)
     except Exception as exc:
         raise SceneLoadError(data_file, f"cannot map ENVI data ({exc})") from exc
     scale = image.metadata.get("reflectance scale factor")
-    wavelengths = None
-    if "wavelength" in image.metadata:
-        try:
-            wavelengths = np.asarray([float(w) for w in image.metadata["wavelength"]])
-        except ValueError as exc:
-            raise SceneLoadError(header, f"non-numeric wavelength list ({exc})") from exc
-        units = str(image.metadata.get("wavelength units", "nm")).lower()
-        if units in ("micrometers", "um", "microns", "µm"):
-            wavelengths = wavelengths * 1000.0
+    wavelengths = header_wavelengths(image.metadata, header, error=SceneLoadError)
     out = _as_float32_cube(header, cube)
     if scale is not None and not np.issubdtype(cube.dtype, np.floating):
         out /= np.float32(float(scale))

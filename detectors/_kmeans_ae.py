@@ -1,4 +1,4 @@
-"""`kmeans-ae`: the paper's two-stage detector (paper.md 5, 8.4).
+"""`kmeans-ae`: the paper's two-stage detector (its sections 5 and 8.4; docs/method.md).
 
 Stage one pre-labels the scene without supervision (MNF, k-means, superpixel vote; see
 `_prelabel`), stage two trains an autoencoder on the pure pixels and scores every pixel by its
@@ -31,11 +31,12 @@ from typing import Any, Literal, Self
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import Scene, SceneError
+
 from ._autoencoder import AutoencoderModel, TrainingReport, load_model, train_autoencoder
 from ._base import BaseDetector
 from ._prelabel import MNF, PAPER_PURITY_WEIGHT, fit_mnf, kmeans_prelabels, pure_superpixels
 from ._regions import colour_image, superpixels
-from ._scene import Scene, SceneError
 
 __all__ = ["KMeansAutoencoderDetector"]
 
@@ -47,7 +48,7 @@ _SCORE_ROWS = 256  # rows of the cube scored at once: bounds the float32 working
 
 
 class KMeansAutoencoderDetector(BaseDetector):
-    """Two-stage anomaly detector: k-means pre-labels, autoencoder scores (paper.md 5).
+    """Two-stage anomaly detector: k-means pre-labels, autoencoder scores (the paper's section 5).
 
     Args:
         n_components: MNF components k-means works on (paper: 10).

@@ -15,8 +15,9 @@ import numpy as np
 import numpy.typing as npt
 from threadpoolctl import threadpool_limits
 
+from clutterscope.core import Scene, SceneError
+
 from ._rx import pixel_statistics
-from ._scene import Scene, SceneError
 
 __all__ = [
     "MNF",

@@ -1,10 +1,11 @@
-"""Superpixels and the superpixel priority of anomalous regions (paper.md 5.2, 8.1, 8.2, 6).
+"""Superpixels and the superpixel priority of anomalous regions (the paper's 5.2, 8.1, 8.2, 6).
 
-Every detector's scores become push targets the same way: the scores are normalised (8.1),
-each SLIC superpixel of the colour image gets the priority of 8.2, and the top-k superpixels
-become `Target`s with their outline polygon and its centroid (the polygon formulas of section
-6), the planner's input. The orchestrator calls `prioritise` after any detector, so plugin
-detectors get priorities too.
+Every detector's scores become push targets the same way: the scores are normalised (the
+paper's 8.1), each SLIC superpixel of the colour image gets the priority of its 8.2, and the
+top-k superpixels become `Target`s with their outline polygon and its centroid (the polygon
+formulas of its section 6), the planner's input. The orchestrator calls `prioritise` after
+any detector, so plugin detectors get priorities too (docs/method.md, "Superpixel priorities
+and targets").
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from ._scene import Scene
+from clutterscope.core import Scene, Target
 
 __all__ = [
     "PAPER_SUPERPIXELS",
@@ -37,38 +38,6 @@ PAPER_COMPACTNESS = 10.0
 _SLIC_MAX_PIXELS = 800_000
 # Pixels per superpixel when the count adapts to a small scene (benchmark scenes of 100 x 100).
 _ADAPTIVE_PIXELS_PER_SUPERPIXEL = 50
-
-
-@dataclass(frozen=True)
-class Target:
-    """One superpixel chosen for a push.
-
-    Attributes:
-        label: The superpixel's label in `Priorities.superpixels`.
-        priority: Its priority (paper.md 8.2).
-        polygon: (N, 2) outline vertices, (x, y) pixels, closed implicitly.
-        centroid: (x, y) pixels, the polygon centroid of section 6.
-        n_pixels: Valid pixels in the superpixel.
-        mean_score: Mean normalised score over them.
-    """
-
-    label: int
-    priority: float
-    polygon: npt.NDArray[np.float64]
-    centroid: tuple[float, float]
-    n_pixels: int
-    mean_score: float
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready description."""
-        return {
-            "label": self.label,
-            "priority": self.priority,
-            "centroid_px": list(self.centroid),
-            "n_pixels": self.n_pixels,
-            "mean_score": self.mean_score,
-            "polygon_px": self.polygon.round(2).tolist(),
-        }
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,7 +129,7 @@ def superpixels(
 def normalise_scores(
     scores: npt.NDArray[np.floating], valid: npt.NDArray[np.bool_]
 ) -> npt.NDArray[np.float32]:
-    """Paper.md 8.1: min-max normalise over the valid pixels, then standardise.
+    """The paper's section 8.1: min-max normalise over the valid pixels, then standardise.
 
     The result counts standard deviations from the mean; NaN outside `valid`.
     """
@@ -182,7 +151,7 @@ def prioritise(
     *,
     k: int = 3,
 ) -> Priorities:
-    """Rank superpixels for pushing by the priority of paper.md 8.2 and return the top k.
+    """Rank superpixels for pushing by the priority of the paper's 8.2 and return the top k.
 
     Priority(p) = (max(p) - median(p)) * std(p) * (#{i in p : p_i > mean(p)})^2 over the
     normalised scores of the superpixel's valid pixels; the squared count favours regions
@@ -228,7 +197,7 @@ def prioritise(
 
 
 def polygon_centroid(polygon: npt.NDArray[np.float64]) -> tuple[float, float]:
-    """Centroid of a closed, non-self-intersecting polygon (paper.md section 6).
+    """Centroid of a closed, non-self-intersecting polygon (the paper's section 6).
 
     C_x = 1/(6A) sum (x_i + x_i+1)(x_i y_i+1 - x_i+1 y_i), likewise C_y, with the signed
     area A = 1/2 sum (x_i y_i+1 - x_i+1 y_i). A degenerate polygon (zero area) falls back to

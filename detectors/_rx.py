@@ -1,6 +1,6 @@
 """Global Reed-Xiaoli (RX): the Mahalanobis distance of every pixel from the scene's statistics.
 
-The field's standard baseline (paper.md Eq. 4). The textbook computation is
+The field's standard baseline (the paper's Eq. 4). The textbook computation is
 
     mu = mean(x_i),  C = sum (x_i - mu)(x_i - mu)^T / N,  d(x) = (x - mu)^T C^-1 (x - mu)
 
@@ -41,8 +41,9 @@ import scipy.linalg
 from scipy.linalg import blas
 from threadpoolctl import threadpool_limits
 
+from clutterscope.core import Scene, SceneError
+
 from ._base import BaseDetector
-from ._scene import Scene, SceneError
 
 __all__ = ["RXDetector", "pixel_statistics"]
 

@@ -8,7 +8,7 @@ Use it from a plugin's test suite::
         check_detector(MyDetector)
 
 `check_detector` raises `AssertionError` with a message saying which rule of the detector
-contract (ARCHITECTURE.md, "Contracts") was broken.
+contract (docs/architecture.md, "Contracts"; docs/plugins.md, section 3) was broken.
 """
 
 from __future__ import annotations
@@ -18,9 +18,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import Scene
+
 from ._base import Detector
 from ._metrics import detection_metrics
-from ._scene import Scene
 
 __all__ = ["check_detector", "make_planted_scene"]
 

@@ -1,7 +1,7 @@
 """The driver layer's errors, one hierarchy.
 
 ```
-Exception
+clutterscope.core.ClutterscopeError
 └── DriverError                  any failure of a device or of a command sent to it
     ├── DriverConnectError       cannot connect, or the connection was lost
     ├── DriverCommandError       the device refused or failed a command (limits, reach, state)
@@ -16,6 +16,8 @@ report it over the bus without parsing messages.
 
 from __future__ import annotations
 
+from clutterscope.core import ClutterscopeError
+
 __all__ = [
     "DriverCommandError",
     "DriverConnectError",
@@ -25,7 +27,7 @@ __all__ = [
 ]
 
 
-class DriverError(Exception):
+class DriverError(ClutterscopeError):
     """Base of every error raised by a driver.
 
     Args:
@@ -55,7 +57,7 @@ class DriverCommandError(DriverError):
     """The device refused or failed a command: a limit, an unreachable target, a wrong state."""
 
 
-class InterlockTripped(DriverError):  # noqa: N818 -- the name ARCHITECTURE.md fixes
+class InterlockTripped(DriverError):  # noqa: N818 -- a public name, sent in error replies
     """A safety interlock (protective stop, e-stop, door) stopped the device."""
 
 

@@ -16,7 +16,7 @@ Calls are numbered from 1 per device, counting only the operations named in `ope
 (all operations when it is None). A pushbroom counts each line it streams as one `lines` call.
 """
 
-# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock, not the loop's
 
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ limits, joint speeds beyond the speed limits, and Cartesian targets (or points o
 line) without an IK solution.
 """
 
-# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock, not the loop's
 
 from __future__ import annotations
 
@@ -20,6 +20,8 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 from pydantic import BaseModel, ConfigDict, Field
+
+from clutterscope.core import HOME_JOINTS
 
 from ._clock import Clock, Offload, run_inline
 from ._errors import (
@@ -39,9 +41,6 @@ __all__ = ["HOME_JOINTS", "MockArm", "MockArmConfig", "MotionObserver"]
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
-
-HOME_JOINTS = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
-"""A folded pose with the flange pointing down, clear of singularities."""
 
 MotionObserver = Callable[
     [npt.NDArray[np.float64], npt.NDArray[np.float64]], Awaitable[None] | None

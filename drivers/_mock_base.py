@@ -1,6 +1,6 @@
 """What every mock device shares: the single-use lifecycle, the clock and the fault knobs."""
 
-# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock, not the loop's
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """`MockLamp`: a relay-switched QTH lamp with a first-order warm-up on simulated time."""
 
-# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock, not the loop's
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """`MockPushbroom`: a line-scan hyperspectral camera that exposes while its rail moves."""
 
-# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock, not the loop's
 
 from __future__ import annotations
 

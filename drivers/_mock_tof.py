@@ -1,6 +1,6 @@
 """`MockTof`: a time-of-flight RGB-D camera whose frames come from an injected renderer."""
 
-# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock, not the loop's
 
 from __future__ import annotations
 

@@ -16,22 +16,22 @@ Conventions every backend follows:
   and raises `DriverTimeoutError` when it runs out.
 - Commands are idempotent and named for the target state (`ensure_on`, `move_to`): repeating
   one that already holds is a no-op.
-- Units are SI (m, s, rad); `wavelengths` are in nm, as in `clutterscope.detectors.Scene`.
+- Units are SI (m, s, rad); `wavelengths` are in nm, as in `clutterscope.core.Scene`.
 """
 
-# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock, not the loop's
 
 from __future__ import annotations
 
 from collections.abc import AsyncGenerator
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Literal, Protocol, Self, TypeVar, runtime_checkable
+from typing import Literal, Protocol, Self, TypeVar, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-from clutterscope.detectors import CameraIntrinsics
+from clutterscope.core import DEFAULT_LINE_CAMERA, CameraIntrinsics, check_array
 
 __all__ = [
     "DEFAULT_TIMEOUT",
@@ -56,10 +56,10 @@ DEFAULT_TIMEOUT = 60.0
 """Default bound, in seconds, of every driver wait (a long rail sweep takes about 100 s at
 1 cm/s, so sweeps pass their own timeout)."""
 
-LINE_PIXELS = 640
-"""Spatial pixels per pushbroom line."""
-LINE_BANDS = 273
-"""Spectral bands per pushbroom line."""
+LINE_PIXELS = DEFAULT_LINE_CAMERA.width
+"""Spatial pixels per pushbroom line (640, the cell's line camera)."""
+LINE_BANDS = DEFAULT_LINE_CAMERA.bands
+"""Spectral bands per pushbroom line (273)."""
 
 DeviceKind = Literal["lamp", "rail", "pushbroom", "tof", "arm"]
 
@@ -104,7 +104,7 @@ class PushbroomLine:
         Raises:
             ValueError: If `counts` is not a (640, 273) uint16 array or a value is not finite.
         """
-        _check_array("counts", self.counts, (LINE_PIXELS, LINE_BANDS), np.uint16)
+        check_array("counts", self.counts, (LINE_PIXELS, LINE_BANDS), np.uint16)
         if not (np.isfinite(self.timestamp) and np.isfinite(self.rail_position)):
             raise ValueError("timestamp and rail_position must be finite")
 
@@ -135,8 +135,8 @@ class TofFrame:
                 is not a rigid transform.
         """
         h, w = self.intrinsics.height, self.intrinsics.width
-        _check_array("rgb", self.rgb, (h, w, 3), np.uint8)
-        _check_array("depth", self.depth, (h, w), np.float32)
+        check_array("rgb", self.rgb, (h, w, 3), np.uint8)
+        check_array("depth", self.depth, (h, w), np.float32)
         if not np.isfinite(self.depth).any():
             raise ValueError("depth has no finite value")
         pose = np.asarray(self.world_T_camera)
@@ -145,15 +145,6 @@ class TofFrame:
         rotation = pose[:3, :3]
         if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6):
             raise ValueError("world_T_camera's rotation is not orthonormal")
-
-
-def _check_array(name: str, array: Any, shape: tuple[int, ...], dtype: type[np.generic]) -> None:
-    if not isinstance(array, np.ndarray):
-        raise ValueError(f"{name} must be a numpy array, got {type(array).__name__}")
-    if array.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
-    if array.dtype != dtype:
-        raise ValueError(f"{name} must be {np.dtype(dtype)}, got {array.dtype}")
 
 
 @runtime_checkable

@@ -5,56 +5,10 @@ arm mocks, with the simulation's renderers injected: the pushbroom sees the pile
 the rail and the arm hold it, under the lamp's current warm-up, and the arm's executed path
 drives the closed gripper through the physics whenever the tip is down among the pile.
 
-Geometry (all in metres; the simulation's world frame, `clutterscope.sim`):
-
-```
-side view (x, z), the rail runs into the page
-
-            flange, base_T_tool from FK
-   base  o--------o
-  [====]/          \ |
-  [====]  0.40 m   [##]--o  cameras: tool_T_camera, 0.70 m above the table
-  [====]  above     ||
-  [====]  the table || tip: tool_T_tip, 0.15 m below the flange
-==[====]== carriage  v
---------------+--------------------------------------- table, z = 0 (mat top 4 mm)
-  x = 0       x = 0.10       x = 0.40 (pile)       x = 0.70: the mat
-
-top view (x, y)
-
-  y = +0.5  B   rail position r = 0 (rail home)         B: the base, y = 0.5 - r
-  y = +0.3      +--------------- mat ---------------+
-                |     p1      p2      p3            |   passes: cameras at x = 0.30,
-  y =  0.0  B   |     :     (pile)     :            |   0.40, 0.50, sweeping towards -y
-                |     v       v       v             |   as r grows
-  y = -0.3      +-----------------------------------+
-  y = -0.5  B   r = 1
-            x = 0     0.30    0.40    0.50          0.70
-```
-
-- World frame: x forward over the table, y along the rail, z up; z = 0 is the table plane
-  and the black mat's top, where objects rest, is `CellGeometry.mat_top` (4 mm) above it.
-- `world_T_base(r)`: the UR3e's controller `base` frame sits on the rail carriage at
-  (`base_x`, y, `base_height`), yawed by pi so that the arm's natural front (base -x)
-  faces the table; y = `rail_direction * (r - rail_centre)`, so rail position 0.5 puts the
-  base at the world origin's y and increasing rail positions sweep towards -y, the direction
-  the simulation's passes scan in.
-- `base_T_tool`: the flange from the UR3e forward kinematics (`Ur3eKinematics`).
-- `tool_T_camera`: one pose for both co-aligned cameras (the ToF and the pushbroom look
-  through the same window in the simulation), 6 cm ahead of the flange axis and 2 cm below
-  the flange face, rotated so that with the tool pointing down (the flange orientation of
-  `HOME_JOINTS`) the camera has the simulation's look-down orientation (`look_down_pose`).
-- `tool_T_tip`: the closed gripper's fingertips, 0.15 m along the flange's z.
-
-The base is mounted 0.40 m above the table at x = 0 (the paper's robot base is the origin of
-x): a UR3e reaches 0.32 m up to hold the cameras 0.70 m above the table over x = 0.30 to
-0.50 (the three default passes and the ToF home pose), and takes the flange 0.24 m below
-the base to put the tip 1 cm above the mat. With the base in line (in y) with the target,
-the tip reaches 1 cm above the mat out to x = 0.375 over +/- 0.25 m of y, x = 0.40 over
-+/- 0.20 m, x = 0.425 over +/- 0.15 m and x = 0.45 over +/- 0.05 m, and not at x = 0.475 or
-beyond: the near two thirds of the pile (x = 0.28 to 0.52) are pushable and its far edge is
-refused, as on the paper's cell, whose arm could only push near its base. The rail extends
-reach along y only.
+Geometry: the cell's fixed transforms are `clutterscope.core.CellGeometry` (its module
+docstring has the sketch, in metres, in the world frame of the simulation): the base on the
+rail carriage, the flange from the UR3e forward kinematics, both co-aligned cameras 6 cm
+ahead of the flange axis and the closed gripper's tip 0.15 m along the flange's z.
 
 Timing: the arm's executed path reaches the physics as the move runs (at the arm's 20 ms
 checks of simulated time), and the arm's next check waits until the physics has taken it in.
@@ -80,34 +34,32 @@ import math
 import threading
 from collections.abc import Callable
 from contextlib import AsyncExitStack
-from dataclasses import dataclass
 from types import TracebackType
 from typing import Protocol, Self, TypeVar, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import (
+    DEFAULT_LINE_CAMERA,
+    DEFAULT_TOF_INTRINSICS,
+    HOME_JOINTS,
+    CellGeometry,
+    ScanPose,
+)
 from clutterscope.sim import (
     CAMERA_WAVELENGTHS,
-    DEFAULT_LINE_INTRINSICS,
-    DEFAULT_TOF_INTRINSICS,
-    DEFAULT_TOF_POSITION,
     LAMP_WARMUP_TIME_CONSTANT,
-    MAT_THICKNESS,
-    PassPlan,
     PileWorld,
     PushbroomSensor,
-    look_down_pose,
     render_line,
     render_tof,
 )
 
-# Not re-exported by clutterscope.sim but fixed by it: the ToF home position, the mat's top
-# and the lamp's warm-up constant, which the cell must agree with.
 from ._clock import SimClock
 from ._errors import DriverCommandError
 from ._faults import FaultConfig
-from ._mock_arm import HOME_JOINTS, MockArm, MockArmConfig
+from ._mock_arm import MockArm, MockArmConfig
 from ._mock_lamp import MockLamp, MockLampConfig
 from ._mock_pushbroom import MockPushbroom, MockPushbroomConfig
 from ._mock_rail import MockRail, MockRailConfig
@@ -152,147 +104,6 @@ class CellFollower(Protocol):
     def lamp_state(self) -> LampState:
         """The real lamp's state (the light the cameras see)."""
         ...
-
-
-@dataclass(frozen=True)
-class ScanPose:
-    """Where a pushbroom pass puts the rail and the arm.
-
-    Attributes:
-        rail_start: Rail position of the pass's first line, m.
-        rail_end: Rail position of its last line, m.
-        base_T_tool: Flange pose in the arm's base frame during the pass, (4, 4).
-    """
-
-    rail_start: float
-    rail_end: float
-    base_T_tool: FloatArray  # noqa: N815 -- frames naming
-
-
-@dataclass(frozen=True)
-class CellGeometry:
-    """The simulated cell's fixed transforms (see the module docstring's sketch).
-
-    Attributes:
-        base_x: World x of the arm's base, m.
-        base_height: World z of the arm's base above the table plane, m.
-        base_yaw: Rotation of the base frame about world z, rad (pi: base -x faces +x).
-        rail_centre: Rail position at which the base is at world y = 0, m.
-        rail_direction: +1 or -1: the world y direction a growing rail position moves in.
-        camera_offset: Camera centre in the tool (flange) frame, m.
-        tip_length: Closed-gripper tip distance along the flange's z, m.
-        mat_top: Height of the mat's top above the table plane, m.
-        contact_height: Tip height above the mat below which the gripper is in the physics, m.
-        tool_down: Flange orientation, in the base frame, that counts as "pointing down":
-            rows of base_R_tool (that of `HOME_JOINTS`).
-    """
-
-    base_x: float = 0.0
-    base_height: float = 0.40
-    base_yaw: float = math.pi
-    rail_centre: float = 0.5
-    rail_direction: float = -1.0
-    camera_offset: tuple[float, float, float] = (0.0, -0.06, 0.02)
-    tip_length: float = 0.15
-    mat_top: float = MAT_THICKNESS
-    contact_height: float = 0.12
-    tool_down: tuple[tuple[float, float, float], ...] = (
-        (0.0, 1.0, 0.0),
-        (1.0, 0.0, 0.0),
-        (0.0, 0.0, -1.0),
-    )
-
-    def world_T_base(self, rail_position: float) -> FloatArray:  # noqa: N802 -- frames naming
-        """The arm's base frame in the world with the carriage at `rail_position` (m)."""
-        c, s = math.cos(self.base_yaw), math.sin(self.base_yaw)
-        pose = np.eye(4)
-        pose[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-        pose[:3, 3] = (
-            self.base_x,
-            self.rail_direction * (rail_position - self.rail_centre),
-            self.base_height,
-        )
-        return pose
-
-    def rail_position_for_base_y(self, y: float) -> float:
-        """The rail position that puts the base at world y = `y` (m)."""
-        return self.rail_centre + y / self.rail_direction
-
-    @property
-    def base_R_tool_down(self) -> FloatArray:  # noqa: N802 -- frames naming
-        """The pointing-down flange orientation in the base frame, (3, 3)."""
-        return np.array(self.tool_down, dtype=float)
-
-    @property
-    def tool_T_camera(self) -> FloatArray:  # noqa: N802 -- frames naming
-        """Both cameras' pose in the flange frame, (4, 4): look-down when the tool is down."""
-        world_R_tool = self.world_T_base(self.rail_centre)[:3, :3] @ self.base_R_tool_down
-        pose = np.eye(4)
-        pose[:3, :3] = world_R_tool.T @ look_down_pose((0.0, 0.0, 0.0))[:3, :3]
-        pose[:3, 3] = self.camera_offset
-        return pose
-
-    @property
-    def tool_T_tip(self) -> FloatArray:  # noqa: N802 -- frames naming
-        """The closed gripper's tip in the flange frame, (4, 4)."""
-        pose = np.eye(4)
-        pose[2, 3] = self.tip_length
-        return pose
-
-    def world_T_camera(  # noqa: N802 -- frames naming
-        self, rail_position: float, base_T_tool: npt.ArrayLike
-    ) -> FloatArray:
-        """Camera pose in the world for a rail position and a flange pose, (4, 4)."""
-        pose = self.world_T_base(rail_position) @ np.asarray(base_T_tool, dtype=float)
-        return np.asarray(pose @ self.tool_T_camera, dtype=float)
-
-    def tip_position(self, rail_position: float, base_T_tool: npt.ArrayLike) -> FloatArray:
-        """World position of the gripper tip for a rail position and a flange pose, (3,)."""
-        pose = self.world_T_base(rail_position) @ np.asarray(base_T_tool, dtype=float)
-        return np.asarray((pose @ self.tool_T_tip)[:3, 3], dtype=float)
-
-    def base_T_tool_for_camera(  # noqa: N802 -- frames naming
-        self, world_T_camera: npt.ArrayLike, rail_position: float
-    ) -> FloatArray:
-        """The flange pose that puts the cameras at `world_T_camera`, (4, 4) in the base frame."""
-        base_T_world = np.linalg.inv(self.world_T_base(rail_position))
-        target = base_T_world @ np.asarray(world_T_camera, dtype=float)
-        return np.asarray(target @ np.linalg.inv(self.tool_T_camera), dtype=float)
-
-    def base_T_tool_for_tip(  # noqa: N802 -- frames naming
-        self, tip: npt.ArrayLike, rail_position: float
-    ) -> FloatArray:
-        """The pointing-down flange pose that puts the gripper tip at world `tip`, (4, 4)."""
-        tip_in_base = np.linalg.inv(self.world_T_base(rail_position)) @ np.r_[tip, 1.0]
-        pose = np.eye(4)
-        pose[:3, :3] = self.base_R_tool_down
-        pose[:3, 3] = tip_in_base[:3] - pose[:3, :3] @ self.tool_T_tip[:3, 3]
-        return pose
-
-    def scan_pose(self, plan: PassPlan) -> ScanPose:
-        """Rail travel and flange pose of a pushbroom pass (`clutterscope.sim.PassPlan`).
-
-        The camera is held in line with the base along y and the rail carries both, so one
-        flange pose serves the whole pass.
-        """
-        y = plan.rail_positions()
-        rail_start = self.rail_position_for_base_y(float(y[0]))
-        camera = look_down_pose((plan.x, float(y[0]), plan.height))
-        return ScanPose(
-            rail_start=rail_start,
-            rail_end=self.rail_position_for_base_y(float(y[-1])),
-            base_T_tool=self.base_T_tool_for_camera(camera, rail_start),
-        )
-
-    def tof_home(self) -> tuple[float, FloatArray]:
-        """Rail position and flange pose that hold the cameras at the ToF home pose.
-
-        Returns:
-            `(rail_position, base_T_tool)`, the cameras at the simulation's
-            `DEFAULT_TOF_POSITION` (0.7 m above the table) looking straight down.
-        """
-        rail = self.rail_position_for_base_y(DEFAULT_TOF_POSITION[1])
-        return rail, self.base_T_tool_for_camera(look_down_pose(DEFAULT_TOF_POSITION), rail)
 
 
 class _WorldThread:
@@ -415,7 +226,7 @@ class SimulatedCell:
         self.world = PileWorld(scenario, seed)
         self.clock = SimClock(time_scale)
         self._worker = _WorldThread(self.clock)
-        self.sensor = PushbroomSensor(DEFAULT_LINE_INTRINSICS)
+        self.sensor = PushbroomSensor(DEFAULT_LINE_CAMERA)
         self._noise_seed = seed
         dark = float(self.sensor.dark.mean())
         self.lamp = MockLamp(
@@ -430,7 +241,7 @@ class SimulatedCell:
         )
         self.pushbroom = MockPushbroom(
             MockPushbroomConfig(
-                exposure=DEFAULT_LINE_INTRINSICS.line_period,
+                exposure=DEFAULT_LINE_CAMERA.line_period,
                 wavelength_min=float(CAMERA_WAVELENGTHS[0]),
                 wavelength_max=float(CAMERA_WAVELENGTHS[-1]),
                 dark_level=dark,

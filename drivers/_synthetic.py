@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from clutterscope.detectors import CameraIntrinsics
+from clutterscope.core import CameraIntrinsics
 
 from ._protocol import LINE_BANDS, LINE_PIXELS, TofFrame
 

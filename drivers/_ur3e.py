@@ -25,8 +25,10 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
+from clutterscope import core
+from clutterscope.core import JOINT_NAMES, RAIL_TRAVEL, UR3E_DH, DhParameters, dh_frames
+
 __all__ = [
-    "ELBOW",
     "IK_MAX_ITERATIONS",
     "IK_POSITION_TOLERANCE",
     "IK_ROTATION_TOLERANCE",
@@ -48,37 +50,15 @@ logger = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class DhParameters:
-    """Standard Denavit-Hartenberg parameters of a six-joint UR arm (metres, radians)."""
-
-    d: tuple[float, float, float, float, float, float]
-    a: tuple[float, float, float, float, float, float]
-    alpha: tuple[float, float, float, float, float, float]
-
-
-UR3E_DH = DhParameters(
-    d=(0.15185, 0.0, 0.0, 0.13105, 0.08535, 0.0921),
-    a=(0.0, -0.24355, -0.2132, 0.0, 0.0, 0.0),
-    alpha=(math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0),
-)
-"""The published UR3e DH table (same as UR's ROS 2 description)."""
-
-JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
-ELBOW = 2
-"""Index of the elbow joint, the one limited to +/- pi."""
-
-POSITION_LIMITS: FloatArray = np.array([2 * math.pi] * 6)
-POSITION_LIMITS[ELBOW] = math.pi
+# The UR3e's tables are `clutterscope.core`'s (the planners' safety check uses the same);
+# the limits here are read-only arrays of them, in rad and rad/s.
+POSITION_LIMITS: FloatArray = np.array(core.UR3E_POSITION_LIMITS)
 POSITION_LIMITS.setflags(write=False)
 """Symmetric joint position limits in rad: +/- 360 deg, elbow +/- 180 deg (UR3e manual)."""
 
-SPEED_LIMITS: FloatArray = np.radians([180.0, 180.0, 180.0, 360.0, 360.0, 360.0])
+SPEED_LIMITS: FloatArray = np.array(core.UR3E_SPEED_LIMITS)
 SPEED_LIMITS.setflags(write=False)
 """Joint speed limits in rad/s: 180 deg/s base, shoulder, elbow; 360 deg/s wrists."""
-
-RAIL_TRAVEL = (0.0, 1.0)
-"""Usable travel of the optional rail joint along y, in metres."""
 
 IK_POSITION_TOLERANCE = 1e-9
 """Flange position error, in metres, at which IK counts as converged."""
@@ -153,12 +133,7 @@ def dh_forward(q: npt.ArrayLike, dh: DhParameters = UR3E_DH) -> FloatArray:
     Returns:
         base_T_tool, (4, 4).
     """
-    pose = np.eye(4)
-    for theta, d, a, alpha in zip(np.asarray(q, float), dh.d, dh.a, dh.alpha, strict=True):
-        c, s = math.cos(theta), math.sin(theta)
-        rz = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
-        pose = pose @ rz @ _dh_transform(d, a, alpha)
-    return pose
+    return np.asarray(dh_frames(q, dh)[0, -1], dtype=float)
 
 
 def build_ur3e_model(*, with_rail: bool = False, dh: DhParameters = UR3E_DH) -> Any:

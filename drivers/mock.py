@@ -4,15 +4,18 @@
 has `kind` and `name = "mock"`. The pushbroom and ToF mocks take renderer callables, so the
 simulated workcell plugs in without this module importing it.
 
-`SimulatedCell` (with `CellGeometry` and `ScanPose`) wires the five mocks to one simulated
-workcell of `clutterscope.sim`; it is imported on first use, so that importing this module
-for `MOCK_DRIVERS` does not start the physics engine's import.
+`SimulatedCell` wires the five mocks to one simulated workcell of `clutterscope.sim`; it is
+imported on first use, so that importing this module for `MOCK_DRIVERS` does not start the
+physics engine's import. The cell's transforms it uses, `CellGeometry` and `ScanPose`, are
+`clutterscope.core`'s, re-exported here.
 """
 
 from __future__ import annotations
 
 import importlib
 from typing import TYPE_CHECKING
+
+from clutterscope.core import CellGeometry, ScanPose
 
 from ._mock_arm import HOME_JOINTS, MockArm, MockArmConfig, MotionObserver
 from ._mock_base import MockDevice
@@ -23,7 +26,7 @@ from ._mock_tof import FrameRenderer, MockTof, MockTofConfig
 from ._synthetic import FlatLineRenderer, FlatTofRenderer
 
 if TYPE_CHECKING:
-    from ._sim_cell import CellFollower, CellGeometry, ScanPose, SimulatedCell
+    from ._sim_cell import CellFollower, SimulatedCell
 
 __all__ = [
     "HOME_JOINTS",
@@ -50,7 +53,7 @@ __all__ = [
     "SimulatedCell",
 ]
 
-_SIM_CELL_NAMES = frozenset({"CellFollower", "CellGeometry", "ScanPose", "SimulatedCell"})
+_SIM_CELL_NAMES = frozenset({"CellFollower", "SimulatedCell"})
 
 MOCK_DRIVERS: tuple[type[MockDevice], ...] = (MockLamp, MockRail, MockPushbroom, MockTof, MockArm)
 """The mock driver classes, one per kind, for `clutterscope_drivers()`."""

@@ -1,6 +1,6 @@
 """clutterscope.perception: from raw pushbroom passes to one RGB-D-hyperspectral `Scene`.
 
-Calibration (paper.md Eq. 1), band-RGB preprocessing (denoise, Eq. 2 sharpening, CLAHE), the
+Calibration (the paper's Eq. 1), band-RGB preprocessing (denoise, Eq. 2 sharpening, CLAHE), the
 paper's homography mosaic, depth-aware geometric registration (the default) and warping of
 every band onto the ToF frame::
 

@@ -1,4 +1,4 @@
-"""Radiometric calibration of raw pushbroom counts to reflectance (paper.md Eq. 1).
+"""Radiometric calibration of raw pushbroom counts to reflectance (the paper's Eq. 1).
 
 ``S_cal = (S_raw - D) / (L - D)``, per detector pixel (column) and band, with D the dark
 reference and L the white (Spectralon) reference. The paper writes ``min(D_HSI)`` and

@@ -1,10 +1,10 @@
 """Errors and warnings of the perception layer, one hierarchy.
 
 ```
-Exception
+clutterscope.core.ClutterscopeError
 └── PerceptionError              anything perception cannot do with its input
     ├── ScanFormatError          a scan folder file is missing, unreadable or inconsistent
-    │                            (also a ValueError); `path` names the file
+    │                            (also a core FormatError, a ValueError); `path` names the file
     └── RegistrationError        the data are readable but cannot be registered
 UserWarning
 └── RegistrationWarning          a documented fallback was taken (recorded in the run record)
@@ -16,29 +16,21 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from clutterscope.core import ClutterscopeError, FormatError
+
 __all__ = ["PerceptionError", "RegistrationError", "RegistrationWarning", "ScanFormatError"]
 
 
-class PerceptionError(Exception):
+class PerceptionError(ClutterscopeError):
     """Base of every error raised by perception."""
 
 
-class ScanFormatError(PerceptionError, ValueError):
+class ScanFormatError(PerceptionError, FormatError):
     """A file of a scan folder is missing, unreadable or inconsistent with the others.
 
-    Args:
-        path: The offending file.
-        message: What is wrong with it.
-
-    Attributes:
-        path: The offending file.
-        reason: What is wrong with it.
+    As every `FormatError`, it is made from the file's path and a message, and keeps them as
+    `path` and `reason`.
     """
-
-    def __init__(self, path: str | os.PathLike[str], message: str) -> None:
-        self.path = Path(path)
-        self.reason = message
-        super().__init__(f"{self.path}: {message}")
 
 
 class RegistrationError(PerceptionError):

@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import least_squares
 
-from clutterscope.detectors import CameraIntrinsics
+from clutterscope.core import CameraIntrinsics
 
 from ._scanio import LineCamera, PassInfo
 
@@ -110,7 +110,7 @@ class PushbroomModel:
     """
 
     camera: LineCamera
-    world_R_camera: FloatArray  # noqa: N815 (frame-named transform, STYLE.md)
+    world_R_camera: FloatArray  # noqa: N815 (a transform is named by its frames: a_R_b)
     origin: FloatArray
     travel: FloatArray
     rail: FloatArray

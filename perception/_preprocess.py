@@ -26,7 +26,7 @@ __all__ = [
     "to_uint8",
 ]
 
-#: Red, green and blue band centres of paper.md section 4.2, nm.
+#: Red, green and blue band centres of the paper's section 4.2, nm.
 RGB_WAVELENGTHS_NM = (707.48, 537.04, 477.27)
 
 UInt8Image = npt.NDArray[np.uint8]

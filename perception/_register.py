@@ -1,4 +1,4 @@
-"""From a scan folder to one registered RGB-D-hyperspectral `Scene` (paper.md section 4).
+"""From a scan folder to one registered RGB-D-hyperspectral `Scene` (the paper's section 4).
 
 Two modes:
 
@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from clutterscope.detectors import Scene
+from clutterscope.core import Scene
 
 from ._calibration import SATURATION_COUNT, Calibration
 from ._errors import RegistrationError, RegistrationWarning

@@ -10,10 +10,8 @@ ground truth under ``truth/``. Every failure is a `ScanFormatError` naming the f
 
 from __future__ import annotations
 
-import json
 import logging
 import os
-import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -21,7 +19,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from clutterscope.detectors import CameraIntrinsics
+from clutterscope.core import (
+    SCAN_FILES,
+    CameraIntrinsics,
+    LineCamera,
+    check_data_size,
+    header_wavelengths,
+    parse_cameras,
+    read_json_object,
+)
 
 from ._errors import ScanFormatError
 
@@ -30,27 +36,6 @@ __all__ = ["EnviRaw", "LineCamera", "PassInfo", "ScanFolder", "ScanTruth", "open
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
-
-_PASS_RE = re.compile(r"^pass_(\d+)\.hdr$")
-
-
-@dataclass(frozen=True)
-class LineCamera:
-    """Pushbroom line-camera intrinsics: perspective across the line, one row along it.
-
-    Attributes:
-        focal_length: Cross-track focal length, px.
-        cx: Principal point along the line, px.
-        width: Pixels per line.
-        bands: Spectral bands.
-        line_period: Time between lines, s.
-    """
-
-    focal_length: float
-    cx: float
-    width: int
-    bands: int
-    line_period: float
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,7 +118,7 @@ class PassInfo:
 
     index: int
     raw: EnviRaw
-    world_R_camera: FloatArray  # noqa: N815 (frame-named transform, STYLE.md)
+    world_R_camera: FloatArray  # noqa: N815 (a transform is named by its frames: a_R_b)
     centres: FloatArray
 
     @property
@@ -183,7 +168,7 @@ class ScanFolder:
     wavelengths: FloatArray
     line_camera: LineCamera
     tof_intrinsics: CameraIntrinsics
-    world_T_tof: FloatArray  # noqa: N815 (frame-named transform, STYLE.md)
+    world_T_tof: FloatArray  # noqa: N815 (a transform is named by its frames: a_T_b)
     tof_rgb: npt.NDArray[np.uint8]
     tof_depth: npt.NDArray[np.float32]
     name: str
@@ -191,7 +176,7 @@ class ScanFolder:
 
     def load_truth(self) -> ScanTruth | None:
         """The ground truth under ``truth/``, or None when the scan has none."""
-        return _load_truth(self.path / "truth", self)
+        return _load_truth(self.path / SCAN_FILES.truth, self)
 
 
 def open_envi(header: str | os.PathLike[str]) -> EnviRaw:
@@ -225,20 +210,8 @@ def open_envi(header: str | os.PathLike[str]) -> EnviRaw:
         offset=int(image.offset),
         wavelengths=None,
     )
-    expected = raw.offset + raw.lines * raw.line_bytes
-    actual = data_file.stat().st_size
-    if actual < expected:
-        raise ScanFormatError(
-            data_file, f"truncated: the header promises {expected} bytes, the file has {actual}"
-        )
-    wavelengths = None
-    if "wavelength" in image.metadata:
-        try:
-            wavelengths = np.asarray([float(w) for w in image.metadata["wavelength"]])
-        except ValueError as exc:
-            raise ScanFormatError(header, f"non-numeric wavelength list ({exc})") from exc
-        if len(wavelengths) != raw.bands:
-            raise ScanFormatError(header, f"{len(wavelengths)} wavelengths for {raw.bands} bands")
+    check_data_size(data_file, raw.offset + raw.lines * raw.line_bytes, error=ScanFormatError)
+    wavelengths = header_wavelengths(image.metadata, header, bands=raw.bands, error=ScanFormatError)
     return replace(raw, wavelengths=wavelengths)
 
 
@@ -259,27 +232,14 @@ def open_scan(scan_dir: str | os.PathLike[str]) -> ScanFolder:
     folder = Path(scan_dir)
     if not folder.is_dir():
         raise ScanFormatError(folder, "not a scan folder (no such directory)")
-    cameras_path = folder / "cameras.json"
-    meta = _read_json(cameras_path)
-    try:
-        tof = meta["tof"]
-        tof_intrinsics = CameraIntrinsics.from_dict(tof["intrinsics"])
-        world_T_tof = np.asarray(tof["world_T_camera"], dtype=np.float64).reshape(4, 4)
-        pb = meta["pushbroom"]
-        li = pb["intrinsics"]
-        line_camera = LineCamera(
-            focal_length=float(li["focal_length"]),
-            cx=float(li["cx"]),
-            width=int(li["width"]),
-            bands=int(li["bands"]),
-            line_period=float(li["line_period"]),
-        )
-        pass_meta: list[dict[str, Any]] = list(pb["passes"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ScanFormatError(cameras_path, f"malformed camera metadata ({exc!r})") from exc
+    cameras_path = folder / SCAN_FILES.cameras
+    meta = read_json_object(cameras_path, error=ScanFormatError)
+    cameras = parse_cameras(meta, cameras_path, error=ScanFormatError)
+    tof_intrinsics, world_T_tof = cameras.tof_intrinsics, cameras.world_T_tof
+    line_camera, pass_meta = cameras.line_camera, cameras.passes
 
     headers = sorted(
-        (int(m.group(1)), p) for p in folder.iterdir() if (m := _PASS_RE.match(p.name)) is not None
+        (k, p) for p in folder.iterdir() if (k := SCAN_FILES.pass_number(p.name)) is not None
     )
     if not headers:
         raise ScanFormatError(folder, "no raw passes (pass_<k>.hdr) in the scan folder")
@@ -287,8 +247,8 @@ def open_scan(scan_dir: str | os.PathLike[str]) -> ScanFolder:
         raise ScanFormatError(
             cameras_path, f"describes {len(pass_meta)} passes, the folder has {len(headers)}"
         )
-    dark = open_envi(folder / "dark.hdr")
-    white = open_envi(folder / "white.hdr")
+    dark = open_envi(folder / SCAN_FILES.dark)
+    white = open_envi(folder / SCAN_FILES.white)
     passes: list[PassInfo] = []
     for (k, header), info in zip(headers, pass_meta, strict=True):
         raw = open_envi(header)
@@ -308,11 +268,11 @@ def open_scan(scan_dir: str | os.PathLike[str]) -> ScanFolder:
     if len(band_counts) > 1:
         raise ScanFormatError(passes[-1].raw.header, f"passes differ in band count: {band_counts}")
     wavelengths = _wavelengths(meta, passes, cameras_path)
-    tof_rgb = _read_rgb(folder / "tof_rgb.png")
-    tof_depth = _read_depth(folder / "tof_depth.npy", tof_rgb.shape[:2])
+    tof_rgb = _read_rgb(folder / SCAN_FILES.tof_rgb)
+    tof_depth = _read_depth(folder / SCAN_FILES.tof_depth, tof_rgb.shape[:2])
     if tof_rgb.shape[:2] != (tof_intrinsics.height, tof_intrinsics.width):
         raise ScanFormatError(
-            folder / "tof_rgb.png",
+            folder / SCAN_FILES.tof_rgb,
             f"{tof_rgb.shape[1]} x {tof_rgb.shape[0]} px, the intrinsics say "
             f"{tof_intrinsics.width} x {tof_intrinsics.height}",
         )
@@ -333,18 +293,6 @@ def open_scan(scan_dir: str | os.PathLike[str]) -> ScanFolder:
         name=name,
         metadata=meta,
     )
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    if not path.is_file():
-        raise ScanFormatError(path, "no such file")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ScanFormatError(path, f"unreadable JSON ({exc})") from exc
-    if not isinstance(data, dict):
-        raise ScanFormatError(path, "expected a JSON object")
-    return data
 
 
 def _pass_info(k: int, raw: EnviRaw, info: dict[str, Any], cameras_path: Path) -> PassInfo:
@@ -413,10 +361,10 @@ def _read_depth(path: Path, shape: tuple[int, ...]) -> npt.NDArray[np.float32]:
 
 
 def _load_truth(truth_dir: Path, scan: ScanFolder) -> ScanTruth | None:
-    index_path = truth_dir / "index.json"
+    index_path = truth_dir / SCAN_FILES.truth_index
     if not index_path.is_file():
         return None
-    index = _read_json(index_path)
+    index = read_json_object(index_path, error=ScanFormatError)
     tof_uv = []
     try:
         entries = {int(e["pass"]): e for e in index["passes"]}
@@ -431,7 +379,7 @@ def _load_truth(truth_dir: Path, scan: ScanFolder) -> ScanTruth | None:
             raise
         raise ScanFormatError(index_path, f"unusable ground truth ({exc!r})") from exc
     mask = None
-    mask_path = truth_dir / "tof_anomaly_mask.png"
+    mask_path = truth_dir / SCAN_FILES.tof_anomaly_mask
     if mask_path.is_file():
         import cv2
 
@@ -439,7 +387,7 @@ def _load_truth(truth_dir: Path, scan: ScanFolder) -> ScanTruth | None:
         if image is not None:
             mask = image > 127
     ids = None
-    ids_path = truth_dir / "tof_object_ids.npy"
+    ids_path = truth_dir / SCAN_FILES.tof_object_ids
     if ids_path.is_file():
         ids = np.asarray(np.load(ids_path, allow_pickle=False), dtype=np.int32)
     return ScanTruth(tof_uv=tof_uv, anomaly_mask=mask, object_ids=ids)

@@ -1,4 +1,4 @@
-"""clutterscope.planners: push planning for the workcell (paper.md section 6).
+"""clutterscope.planners: push planning for the workcell (the paper's section 6).
 
 Pure and deterministic: a frozen `CellModel` (the injected UR3e kinematics, the rail, limits and
 state), the scene and the targets in; `PushPlan`s with a status, and a sampled trajectory when

@@ -2,8 +2,8 @@
 
 The planners sit beside `clutterscope.drivers`, not above it, so they do not import its UR3e
 model: the orchestrator injects it (`clutterscope.drivers.Ur3eKinematics` satisfies
-`ArmKinematics`). The few DH numbers the safety check needs to place every joint frame are
-copied here from the published table; `drivers/_ur3e.py` is the other user of that table.
+`ArmKinematics`). The DH table the safety check places every joint frame with (`dh_frames`)
+and the joint limits are `clutterscope.core`'s, the same the drivers build their model from.
 
 Frames: `world` (x over the table, y along the rail, z up, the table plane at
 `CellModel.table_height`), `base` (the arm controller's base frame, carried by the rail),
@@ -20,6 +20,14 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import (
+    UR3E_DH,
+    UR3E_POSITION_LIMITS,
+    UR3E_SPEED_LIMITS,
+    Joints6,
+    dh_frames,
+)
+
 __all__ = [
     "UR3E_DH_A",
     "UR3E_DH_ALPHA",
@@ -34,19 +42,14 @@ __all__ = [
 
 FloatArray = npt.NDArray[np.float64]
 
-# The published UR3e DH table (metres, radians); `drivers/_ur3e.py` builds its model from it.
-UR3E_DH_D = (0.15185, 0.0, 0.0, 0.13105, 0.08535, 0.0921)
-UR3E_DH_A = (0.0, -0.24355, -0.2132, 0.0, 0.0, 0.0)
-UR3E_DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+# The UR3e DH table's columns (metres, radians), as `clutterscope.core.UR3E_DH` holds them.
+UR3E_DH_D = UR3E_DH.d
+UR3E_DH_A = UR3E_DH.a
+UR3E_DH_ALPHA = UR3E_DH.alpha
 
-Joints6 = tuple[float, float, float, float, float, float]
 Vector3 = tuple[float, float, float]
 
 _TURN = 2 * math.pi
-UR3E_POSITION_LIMITS: Joints6 = (_TURN, _TURN, math.pi, _TURN, _TURN, _TURN)
-"""Symmetric joint position limits, rad: +/- 360 deg, elbow +/- 180 deg (UR3e manual)."""
-UR3E_SPEED_LIMITS: Joints6 = (math.pi, math.pi, math.pi, _TURN, _TURN, _TURN)
-"""Joint speed limits, rad/s: 180 deg/s base, shoulder, elbow; 360 deg/s wrists."""
 
 
 @runtime_checkable
@@ -82,35 +85,6 @@ class ArmKinematics(Protocol):
     ) -> IkSolution:
         """Joints that put the flange at `base_T_tool`, searched from `q_seed`."""
         ...
-
-
-def dh_frames(q: npt.ArrayLike) -> FloatArray:
-    """The UR3e's base and six DH link frames in the base frame, for many configurations.
-
-    An independent check of the injected kinematics (the safety check uses it): the DH
-    product Rz(theta) Tz(d) Tx(a) Rx(alpha) per joint, vectorised over samples.
-
-    Args:
-        q: (K, 6) or (6,) joint angles, rad.
-
-    Returns:
-        (K, 7, 4, 4) base_T_link: the base, then the frame after each joint (the last is the
-        flange, base_T_tool).
-    """
-    angles = np.atleast_2d(np.asarray(q, dtype=float))
-    count = angles.shape[0]
-    frames = np.empty((count, 7, 4, 4))
-    frames[:, 0] = np.eye(4)
-    for j, (d, a, alpha) in enumerate(zip(UR3E_DH_D, UR3E_DH_A, UR3E_DH_ALPHA, strict=True)):
-        c, s = np.cos(angles[:, j]), np.sin(angles[:, j])
-        ca, sa = math.cos(alpha), math.sin(alpha)
-        link = np.zeros((count, 4, 4))
-        link[:, 0] = np.stack([c, -s * ca, s * sa, a * c], axis=-1)
-        link[:, 1] = np.stack([s, c * ca, -c * sa, a * s], axis=-1)
-        link[:, 2] = (0.0, sa, ca, d)
-        link[:, 3] = (0.0, 0.0, 0.0, 1.0)
-        frames[:, j + 1] = frames[:, j] @ link
-    return frames
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,4 +1,4 @@
-"""`RadialPushPlanner`: the paper's minimum-volume radial pushes (paper.md section 6).
+"""`RadialPushPlanner`: the paper's minimum-volume radial pushes (its section 6).
 
 For each target, straight pushes of `push_length` radiate from its polygon centroid every
 2 pi / `n_directions` (pi / 12 by default). Each is scored by the clutter volume it crosses: the
@@ -35,7 +35,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from clutterscope.detectors import Scene, Target
+from clutterscope.core import Scene, Target
 
 from ._kinematics import CellModel, FloatArray
 from ._safety import SafetyEnvelope, check_plan
@@ -193,7 +193,7 @@ def _metres_per_pixel(scene: Scene, plane_height: float, px: tuple[float, float]
 
 
 class RadialPushPlanner:
-    """Minimum-volume radial pushes for anomalous targets (paper.md section 6).
+    """Minimum-volume radial pushes for anomalous targets (the paper's section 6).
 
     Args:
         n_directions: Candidate push directions, evenly spaced from angle 0 (24: every pi/12).

@@ -20,6 +20,8 @@ from typing import Any, Literal
 
 import pluggy
 
+from clutterscope.core import ClutterscopeError
+
 from . import _builtin, hookspecs
 
 __all__ = [
@@ -54,7 +56,7 @@ _REQUIRED_METHODS: dict[PluginKind, tuple[str, ...]] = {
 _NAME = re.compile(r"^[a-z0-9][a-z0-9._-]*$")
 
 
-class PluginError(LookupError):
+class PluginError(ClutterscopeError, LookupError):
     """Base of the errors raised when looking a plugin class up."""
 
 

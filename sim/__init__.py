@@ -1,9 +1,11 @@
 """clutterscope.sim: the simulated workcell (physics, materials and spectra, rendering, truth).
 
-A seeded :class:`PileWorld` holds one scenario of paper.md section 7 in a headless pybullet
+A seeded :class:`PileWorld` holds one scenario of the paper's section 7 in a headless pybullet
 server; :func:`render_tof` and :func:`render_pass` render the ToF RGB-D frame and raw
 pushbroom lines from it; :func:`write_scan` writes a whole scan as the real cell would.
 """
+
+from clutterscope.core import MAT_THICKNESS, PassPlan
 
 from ._camera import (
     DEFAULT_LINE_INTRINSICS,
@@ -16,7 +18,6 @@ from ._camera import (
 from ._materials import Material, earthlib_spectrum, get_material, list_materials, prospect_leaf
 from ._physics import (
     FIRST_OBJECT_ID,
-    MAT_THICKNESS,
     MISS_ID,
     TABLE_ID,
     WHITE_TILE_ID,
@@ -27,7 +28,6 @@ from ._physics import (
 from ._render import (
     LAMP_POSITION,
     MAX_COUNT,
-    PassPlan,
     PassTruth,
     PushbroomSensor,
     ToFFrame,

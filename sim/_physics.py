@@ -14,6 +14,10 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+# The mat's top and the white tile's place are the cell's (`clutterscope.core`): the
+# simulation builds them where the orchestrator and the drivers expect them.
+from clutterscope.core import MAT_THICKNESS, WHITE_TILE_CENTRE
+
 from ._quiet import c_output_silenced
 
 # pybullet's C core prints its build time on import and "argv[0]=" on connect, straight to the
@@ -40,8 +44,6 @@ MISS_ID = -1
 #: First object id of pile objects.
 FIRST_OBJECT_ID = 2
 
-#: Thickness of the black mat, m; its top is the working surface.
-MAT_THICKNESS = 0.004
 #: How far the mat's collision box reaches below the table plane, m. Its top stays at
 #: MAT_THICKNESS (what the cameras see). A box only 4 mm thick lets thin pieces (bags, leaves)
 #: pressed into it by the objects dropped on them be pushed out through its underside, and
@@ -53,9 +55,8 @@ MAT_CENTRE = (0.40, 0.0)
 MAT_SIZE = 0.60
 #: Pile centre on the mat, m.
 PILE_CENTRE = (0.40, 0.0)
-#: Spectralon sheet: centre (x, y), size (x, y) and thickness, m. It lies on the mat outside
-#: the pile and spans the middle pass's full swath so every pixel sees it.
-WHITE_TILE_CENTRE = (0.40, -0.245)
+#: Spectralon sheet: size (x, y) and thickness, m. It lies on the mat outside the pile and
+#: spans the middle pass's full swath so every pixel sees it.
 WHITE_TILE_SIZE = (0.30, 0.05)
 WHITE_TILE_THICKNESS = 0.010
 
@@ -168,7 +169,7 @@ _SCENARIOS: dict[str, _Scenario] = {
 
 
 def list_scenarios() -> list[tuple[str, str]]:
-    """The simulated scenarios of paper.md section 7.
+    """The simulated scenarios of the paper's section 7.
 
     Returns:
         ``(name, one-line description)`` pairs; the names are the CLI names.
@@ -833,7 +834,7 @@ class PileWorld:
         return {o.object_id for o in self.objects if o.is_anomaly}
 
     def visible_anomaly_pixels(self, id_image: IntArray | None = None) -> int:
-        """Number of pixels showing an anomaly (the exposure measure of paper.md Table 1).
+        """Number of pixels showing an anomaly (the exposure measure of the paper's Table 1).
 
         Args:
             id_image: a ground-truth id image; the home ToF id image when None.

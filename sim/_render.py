@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import WHITE_TILE_CENTRE, PassPlan
+
 from ._camera import (
     DEFAULT_LINE_INTRINSICS,
     DEFAULT_TOF_INTRINSICS,
@@ -29,7 +31,6 @@ from ._physics import (
     MAT_SIZE,
     MISS_ID,
     TABLE_ID,
-    WHITE_TILE_CENTRE,
     IntArray,
     PileWorld,
     rotation_matrix,
@@ -193,7 +194,7 @@ class ToFFrame:
     anomaly_mask: npt.NDArray[np.bool_]
     classes: list[str]
     intrinsics: CameraIntrinsics
-    world_T_camera: FloatArray  # noqa: N815 (frame-named transform, STYLE.md)
+    world_T_camera: FloatArray  # noqa: N815 (a transform is named by its frames: a_T_b)
 
 
 def render_tof(
@@ -252,55 +253,10 @@ def render_tof(
     )
 
 
-@dataclass(frozen=True)
-class PassPlan:
-    """One pushbroom pass: the arm at a scan pose, the rail sweeping at constant speed.
-
-    The line camera looks straight down from ``height`` at cross-track position ``x``; the
-    rail starts at ``y_start`` and moves towards -y at ``speed``, one line every
-    ``line_period``. ``yaw`` turns the camera about the vertical (its optical axis), as a
-    mount misalignment does; a plan as commanded has 0.
-
-    Attributes:
-        x: cross-track camera position, m.
-        y_start: rail (camera) y at the first exposure, m.
-        n_lines: number of lines.
-        height: camera height above the world origin plane, m.
-        speed: rail speed, m/s.
-        line_period: time between lines, s.
-        yaw: camera rotation about the world vertical, rad (positive turns camera x towards
-            world +y).
-    """
-
-    x: float
-    y_start: float
-    n_lines: int
-    height: float = 0.70
-    speed: float = 0.01
-    line_period: float = 0.060
-    yaw: float = 0.0
-
-    def rail_positions(self) -> FloatArray:
-        """Camera y at each exposure, m."""
-        t = np.arange(self.n_lines) * self.line_period
-        return np.asarray(self.y_start - self.speed * t, dtype=np.float64)
-
-    def line_poses(self) -> FloatArray:
-        """(n_lines, 4, 4) ``world_T_camera`` of each line."""
-        y = self.rail_positions()
-        pose = look_down_pose((self.x, 0.0, self.height))
-        if self.yaw:
-            c, s = np.cos(self.yaw), np.sin(self.yaw)
-            pose[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ pose[:3, :3]
-        poses = np.tile(pose, (self.n_lines, 1, 1))
-        poses[:, 1, 3] = y
-        return poses
-
-
 def default_passes(seed: int = 0, *, y_start: float = 0.14, y_end: float = -0.14) -> list[PassPlan]:
     """The default scan: three passes offset 10 cm across-track, overlapping.
 
-    Pass lengths vary by up to +/-10 lines (paper.md section 4.3), drawn from ``seed``.
+    Pass lengths vary by up to +/-10 lines (the paper's section 4.3), drawn from ``seed``.
 
     Args:
         seed: random seed for the length variation.

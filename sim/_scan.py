@@ -14,10 +14,11 @@ import numpy as np
 import numpy.typing as npt
 import spectral.io.envi as envi
 
+from clutterscope.core import SCAN_FILES, PassPlan, cameras_document, raw_header, tof_entry
+
 from ._camera import DEFAULT_LINE_INTRINSICS, DEFAULT_TOF_INTRINSICS
 from ._physics import PileWorld
 from ._render import (
-    PassPlan,
     PushbroomSensor,
     default_passes,
     render_pass,
@@ -132,17 +133,13 @@ def draw_pose_errors(n_passes: int, seed: int) -> list[PoseError]:
 
 
 def _envi(path: Path, lines: int, description: str) -> tuple[Path, np.memmap[Any, Any]]:
-    meta = {
-        "lines": lines,
-        "samples": DEFAULT_LINE_INTRINSICS.width,
-        "bands": len(CAMERA_WAVELENGTHS),
-        "interleave": "bil",
-        "data type": 12,  # uint16
-        "byte order": 0,
-        "wavelength units": "Nanometers",
-        "wavelength": [f"{w:.2f}" for w in CAMERA_WAVELENGTHS],
-        "description": description,
-    }
+    meta = raw_header(
+        lines=lines,
+        samples=DEFAULT_LINE_INTRINSICS.width,
+        wavelengths=CAMERA_WAVELENGTHS.tolist(),
+        description=description,
+        decimals=2,
+    )
     img = envi.create_image(str(path), meta, ext=".bil", force=True)
     # BIL keeps each camera line contiguous on disk: (lines, bands, samples).
     return path, img.open_memmap(interleave="source", writable=True)
@@ -210,7 +207,8 @@ def write_scan(
     own = isinstance(world, str)
     w = PileWorld(world, seed) if isinstance(world, str) else world
     out = Path(out_dir)
-    (out / "truth").mkdir(parents=True, exist_ok=True)
+    truth_dir = out / SCAN_FILES.truth
+    truth_dir.mkdir(parents=True, exist_ok=True)
     (out / "preview").mkdir(exist_ok=True)
     rng = np.random.default_rng(seed + 100)
     plans = default_passes(seed) if passes is None else passes
@@ -223,12 +221,12 @@ def write_scan(
     try:
         t0 = time.perf_counter()
         tof = render_tof(w, warm_fraction=warm_fraction, rng=rng)
-        cv2.imwrite(str(out / "tof_rgb.png"), tof.rgb[..., ::-1])
-        np.save(out / "tof_depth.npy", tof.depth)
-        np.save(out / "truth" / "tof_object_ids.npy", tof.object_ids)
-        np.save(out / "truth" / "tof_material_class.npy", tof.material_class)
+        cv2.imwrite(str(out / SCAN_FILES.tof_rgb), tof.rgb[..., ::-1])
+        np.save(out / SCAN_FILES.tof_depth, tof.depth)
+        np.save(truth_dir / SCAN_FILES.tof_object_ids, tof.object_ids)
+        np.save(truth_dir / "tof_material_class.npy", tof.material_class)
         cv2.imwrite(
-            str(out / "truth" / "tof_anomaly_mask.png"), tof.anomaly_mask.astype(np.uint8) * 255
+            str(truth_dir / SCAN_FILES.tof_anomaly_mask), tof.anomaly_mask.astype(np.uint8) * 255
         )
         tof_ids = tof.object_ids.astype(np.int64)
         visible_pixels = w.visible_anomaly_pixels(tof_ids)
@@ -238,11 +236,11 @@ def write_scan(
         t0 = time.perf_counter()
         # References in blocks of lines, as the passes: the noise stream is the same as for
         # one block of all the lines, and memory stays that of a block.
-        dark_path, dark = _envi(out / "dark.hdr", reference_lines, "dark reference, lamp off")
+        dark_path, dark = _envi(out / SCAN_FILES.dark, reference_lines, "dark reference, lamp off")
         dark_rgb = _write_reference(dark, lambda n: sensor.dark_lines(n, rng))
         del dark
         white_path, white = _envi(
-            out / "white.hdr", reference_lines, "white reference over the Spectralon tile"
+            out / SCAN_FILES.white, reference_lines, "white reference over the Spectralon tile"
         )
         white_rgb = _write_reference(
             white,
@@ -256,7 +254,7 @@ def write_scan(
         pass_meta = []
         for k, plan in enumerate(plans):
             t0 = time.perf_counter()
-            path, mm = _envi(out / f"pass_{k}.hdr", plan.n_lines, f"raw pass {k}")
+            path, mm = _envi(out / SCAN_FILES.pass_header(k), plan.n_lines, f"raw pass {k}")
             truths = []
             false_colour = []
             line = 0
@@ -276,12 +274,11 @@ def write_scan(
             del mm
             preview = _false_colour(np.concatenate(false_colour), dark_rgb, white_rgb)
             cv2.imwrite(str(out / "preview" / f"pass_{k}.png"), preview[..., ::-1])
-            stem = out / "truth" / f"pass_{k}"
-            files = {}
-            for name in ("object_ids", "material_class", "anomaly_mask", "tof_uv"):
-                np.save(f"{stem}_{name}.npy", np.concatenate([getattr(t, name) for t in truths]))
-                files[name] = f"pass_{k}_{name}.npy"
-            index["passes"].append({"pass": k, "raw": path.name, **files})  # type: ignore[attr-defined]
+            kinds = ("object_ids", "material_class", "anomaly_mask", "tof_uv")
+            for kind in kinds:
+                array = np.concatenate([getattr(t, kind) for t in truths])
+                np.save(truth_dir / SCAN_FILES.pass_truth(k, kind), array)
+            index["passes"].append(SCAN_FILES.truth_index_entry(k, kinds))  # type: ignore[attr-defined]
             pass_paths.append(path)
             pass_meta.append(
                 {
@@ -292,7 +289,7 @@ def write_scan(
             )
             seconds[f"pass_{k}"] = time.perf_counter() - t0
 
-        (out / "truth" / "index.json").write_text(json.dumps(index, indent=1))
+        (truth_dir / SCAN_FILES.truth_index).write_text(json.dumps(index, indent=1))
         calibration = {
             "note": "true pass geometry; cameras.json holds the nominal one",
             "passes": [
@@ -305,25 +302,22 @@ def write_scan(
                 for k, (e, t) in enumerate(zip(errors, true_plans, strict=True))
             ],
         }
-        (out / "truth" / "calibration.json").write_text(json.dumps(calibration, indent=1))
-        cameras = {
-            "tof": {
-                "intrinsics": asdict(DEFAULT_TOF_INTRINSICS),
-                "world_T_camera": tof.world_T_camera.tolist(),
-            },
-            "pushbroom": {
-                "intrinsics": asdict(sensor.intrinsics),
-                "wavelength_nm": CAMERA_WAVELENGTHS.tolist(),
-                "poses": "nominal",
-                "passes": pass_meta,
-            },
-            "scenario": w.scenario,
-            "seed": w.seed,
-            "warm_fraction": warm_fraction,
-            "visible_anomaly_pixels": visible_pixels,
-            "visible_anomaly_fraction": visible_fraction,
-        }
-        (out / "cameras.json").write_text(json.dumps(cameras))
+        (truth_dir / "calibration.json").write_text(json.dumps(calibration, indent=1))
+        cameras = cameras_document(
+            tof_entry(DEFAULT_TOF_INTRINSICS, tof.world_T_camera),
+            line_camera=sensor.intrinsics,
+            wavelengths=CAMERA_WAVELENGTHS,
+            poses="nominal",
+            passes=pass_meta,
+        )
+        cameras.update(
+            scenario=w.scenario,
+            seed=w.seed,
+            warm_fraction=warm_fraction,
+            visible_anomaly_pixels=visible_pixels,
+            visible_anomaly_fraction=visible_fraction,
+        )
+        (out / SCAN_FILES.cameras).write_text(json.dumps(cameras))
     finally:
         if own:
             w.close()

@@ -13,7 +13,7 @@ from skimage.color import deltaE_ciede2000
 FloatArray = npt.NDArray[np.float64]
 
 #: Band spacing of the simulated VNIR pushbroom camera, nm. It is the spacing that puts band
-#: centres on the three wavelengths paper.md section 4.2 quotes (477.27, 537.04, 707.48 nm are
+#: centres on the three wavelengths the paper's section 4.2 quotes (477.27, 537.04, 707.48 nm are
 #: bands 35, 62 and 139), i.e. a Headwall-like 2.2 nm grid.
 _BAND_STEP_NM = (707.48 - 477.27) / 104.0
 _BAND_START_NM = 477.27 - 35 * _BAND_STEP_NM
@@ -32,7 +32,7 @@ LAMP_NOMINAL_TEMPERATURE = 3000.0
 LAMP_COLD_TEMPERATURE = 2600.0
 #: Relative radiant output right after switch-on (1.0 once warm).
 LAMP_COLD_OUTPUT = 0.55
-#: First-order warm-up time constant, s. Lab practice waits 15-30 min (HARDWARE.md); with
+#: First-order warm-up time constant, s. Lab practice waits 15-30 min for a QTH lamp; with
 #: tau = 300 s the spectral output is within 0.5 % after ~25 min.
 LAMP_WARMUP_TIME_CONSTANT = 300.0
 

@@ -15,7 +15,9 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SUBPACKAGES = ("orchestrator", "plugins", "drivers", "perception", "detectors", "planners", "sim")
+SUBPACKAGES = (
+    "orchestrator", "plugins", "drivers", "perception", "detectors", "planners", "sim", "core",
+)  # fmt: skip
 # Left out of the copy that the wheel is built from: local state, not sources.
 NOT_SOURCES = shutil.ignore_patterns(
     ".git", ".venv", ".typecheck", "build", "dist", "*.egg-info", "__pycache__", ".*_cache",

@@ -1,8 +1,10 @@
-"""The `Scene`: one registered RGB-D-hyperspectral view of the workcell.
+"""The `Scene`: one registered RGB-D-hyperspectral view of the workcell, and a push `Target`.
 
-This is the data contract every detector and planner is written against (ARCHITECTURE.md,
-"Contracts"). It is deliberately a plain frozen dataclass of numpy arrays: no lazy loading, no
-behaviour beyond validation, so a plugin author can build one from anything.
+This is the data contract every detector and planner is written against
+(docs/architecture.md, "Contracts"). It is deliberately a plain frozen dataclass of numpy
+arrays: no lazy loading, no behaviour beyond validation, so a plugin author can build one from
+anything. A `Target` is what the detectors' superpixel priorities hand the planners: one
+region to push, with its outline and centroid in the scene's pixels.
 """
 
 from __future__ import annotations
@@ -13,79 +15,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["CameraIntrinsics", "Scene", "SceneError"]
+from ._camera import CameraIntrinsics
+from ._errors import ClutterscopeError
+
+__all__ = ["Scene", "SceneError", "Target", "check_array"]
 
 
-class SceneError(ValueError):
+class SceneError(ClutterscopeError, ValueError):
     """A scene's arrays do not fit the `Scene` contract (shape, dtype or values)."""
-
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics of the camera whose pixel grid the scene is on.
-
-    Attributes:
-        fx: Focal length along x, in pixels.
-        fy: Focal length along y, in pixels.
-        cx: Principal point x, in pixels.
-        cy: Principal point y, in pixels.
-        width: Image width in pixels.
-        height: Image height in pixels.
-    """
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @property
-    def matrix(self) -> npt.NDArray[np.float64]:
-        """The 3 x 3 camera matrix K."""
-        return np.array(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
-        )
-
-    def pixel_rays(self) -> npt.NDArray[np.float64]:
-        """Unit ray directions in the camera frame through every pixel centre, (H, W, 3)."""
-        u, v = np.meshgrid(
-            np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64)
-        )
-        rays = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], -1)
-        unit: npt.NDArray[np.float64] = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
-        return unit
-
-    def project(self, camera_points: npt.ArrayLike) -> npt.NDArray[np.float64]:
-        """Project camera-frame points (N, 3) to pixel coordinates (N, 2), (u, v)."""
-        points = np.asarray(camera_points, dtype=np.float64)
-        z = points[:, 2]
-        u = self.fx * points[:, 0] / z + self.cx
-        v = self.fy * points[:, 1] / z + self.cy
-        return np.stack([u, v], axis=-1)
-
-    def to_dict(self) -> dict[str, float | int]:
-        """A JSON-ready dictionary of the intrinsics."""
-        return {
-            "fx": self.fx,
-            "fy": self.fy,
-            "cx": self.cx,
-            "cy": self.cy,
-            "width": self.width,
-            "height": self.height,
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> CameraIntrinsics:
-        """Build intrinsics from `to_dict`'s output."""
-        return cls(
-            fx=float(data["fx"]),
-            fy=float(data["fy"]),
-            cx=float(data["cx"]),
-            cy=float(data["cy"]),
-            width=int(data["width"]),
-            height=int(data["height"]),
-        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,11 +67,11 @@ class Scene:
         if known.any() and not (known.all() and np.all(np.diff(wavelengths) > 0)):
             raise SceneError("wavelengths must be strictly increasing nm, or all NaN if unknown")
         object.__setattr__(self, "wavelengths", wavelengths)
-        _check_plane("valid", self.valid, (height, width), np.bool_)
+        check_array("valid", self.valid, (height, width), np.bool_, error=SceneError)
         if self.rgb is not None:
-            _check_plane("rgb", self.rgb, (height, width, 3), np.uint8)
+            check_array("rgb", self.rgb, (height, width, 3), np.uint8, error=SceneError)
         if self.depth is not None:
-            _check_plane("depth", self.depth, (height, width), np.float32)
+            check_array("depth", self.depth, (height, width), np.float32, error=SceneError)
         if self.pose is not None:
             pose = np.asarray(self.pose, dtype=np.float64)
             if pose.shape != (4, 4):
@@ -165,10 +102,54 @@ class Scene:
         return int(np.argmin(np.abs(self.wavelengths - wavelength_nm)))
 
 
-def _check_plane(what: str, array: object, shape: tuple[int, ...], dtype: type[np.generic]) -> None:
+def check_array(
+    what: str,
+    array: object,
+    shape: tuple[int, ...],
+    dtype: type[np.generic],
+    *,
+    error: type[ValueError] = ValueError,
+) -> None:
+    """Check that `array` is a numpy array of `shape` and `dtype` (a scene's plane, a frame's).
+
+    Raises:
+        ValueError: (`error`) Naming `what` and what is wrong with it.
+    """
     if not isinstance(array, np.ndarray):
-        raise SceneError(f"{what} must be a numpy array, got {type(array).__name__}")
+        raise error(f"{what} must be a numpy array, got {type(array).__name__}")
     if array.shape != shape:
-        raise SceneError(f"{what} must have shape {shape}, got {array.shape}")
+        raise error(f"{what} must have shape {shape}, got {array.shape}")
     if array.dtype != dtype:
-        raise SceneError(f"{what} must be {np.dtype(dtype)}, got {array.dtype}")
+        raise error(f"{what} must be {np.dtype(dtype)}, got {array.dtype}")
+
+
+@dataclass(frozen=True)
+class Target:
+    """One superpixel chosen for a push.
+
+    Attributes:
+        label: The superpixel's label in `Priorities.superpixels`.
+        priority: Its priority (the paper's section 8.2).
+        polygon: (N, 2) outline vertices, (x, y) pixels, closed implicitly.
+        centroid: (x, y) pixels, the polygon centroid of section 6.
+        n_pixels: Valid pixels in the superpixel.
+        mean_score: Mean normalised score over them.
+    """
+
+    label: int
+    priority: float
+    polygon: npt.NDArray[np.float64]
+    centroid: tuple[float, float]
+    n_pixels: int
+    mean_score: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready description."""
+        return {
+            "label": self.label,
+            "priority": self.priority,
+            "centroid_px": list(self.centroid),
+            "n_pixels": self.n_pixels,
+            "mean_score": self.mean_score,
+            "polygon_px": self.polygon.round(2).tolist(),
+        }

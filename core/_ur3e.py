@@ -1,0 +1,97 @@
+"""The UR3e's published tables, once: DH parameters, joint limits and speeds, the home pose.
+
+Both users build on these: `clutterscope.drivers` makes its pinocchio model and IK from
+`UR3E_DH` and the limits, and `clutterscope.planners` places every joint frame for its safety
+check with `dh_frames` and plans within the same limits. The rail the arm rides is the cell's
+(`RAIL_TRAVEL`).
+
+Frames: the arm controller's ``base`` frame (the DH base frame, in which RTDE poses and moveL
+targets are expressed) to the tool flange.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "ELBOW",
+    "HOME_JOINTS",
+    "JOINT_NAMES",
+    "RAIL_TRAVEL",
+    "UR3E_DH",
+    "UR3E_POSITION_LIMITS",
+    "UR3E_SPEED_LIMITS",
+    "DhParameters",
+    "Joints6",
+    "dh_frames",
+]
+
+FloatArray = npt.NDArray[np.float64]
+Joints6 = tuple[float, float, float, float, float, float]
+
+
+@dataclass(frozen=True)
+class DhParameters:
+    """Standard Denavit-Hartenberg parameters of a six-joint UR arm (metres, radians)."""
+
+    d: Joints6
+    a: Joints6
+    alpha: Joints6
+
+
+UR3E_DH = DhParameters(
+    d=(0.15185, 0.0, 0.0, 0.13105, 0.08535, 0.0921),
+    a=(0.0, -0.24355, -0.2132, 0.0, 0.0, 0.0),
+    alpha=(math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0),
+)
+"""The published UR3e DH table (same as UR's ROS 2 description)."""
+
+JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+ELBOW = 2
+"""Index of the elbow joint, the one limited to +/- pi."""
+
+_TURN = 2 * math.pi
+UR3E_POSITION_LIMITS: Joints6 = (_TURN, _TURN, math.pi, _TURN, _TURN, _TURN)
+"""Symmetric joint position limits, rad: +/- 360 deg, elbow +/- 180 deg (UR3e manual)."""
+UR3E_SPEED_LIMITS: Joints6 = (math.pi, math.pi, math.pi, _TURN, _TURN, _TURN)
+"""Joint speed limits, rad/s: 180 deg/s base, shoulder, elbow; 360 deg/s wrists."""
+
+RAIL_TRAVEL = (0.0, 1.0)
+"""Usable travel of the rail the arm rides, m."""
+
+HOME_JOINTS: Joints6 = (0.0, -math.pi / 2, math.pi / 2, -math.pi / 2, -math.pi / 2, 0.0)
+"""The arm's home configuration, rad: folded, the flange pointing down, clear of singularities."""
+
+
+def dh_frames(q: npt.ArrayLike, dh: DhParameters = UR3E_DH) -> FloatArray:
+    """The arm's base and six DH link frames in the base frame, for many configurations.
+
+    The DH product Rz(theta) Tz(d) Tx(a) Rx(alpha) per joint, vectorised over samples: an
+    independent check of any kinematics built from the same table.
+
+    Args:
+        q: (K, 6) or (6,) joint angles, rad.
+        dh: The DH table.
+
+    Returns:
+        (K, 7, 4, 4) base_T_link: the base, then the frame after each joint (the last is the
+        flange, base_T_tool).
+    """
+    angles = np.atleast_2d(np.asarray(q, dtype=float))
+    count = angles.shape[0]
+    frames = np.empty((count, 7, 4, 4))
+    frames[:, 0] = np.eye(4)
+    for j, (d, a, alpha) in enumerate(zip(dh.d, dh.a, dh.alpha, strict=True)):
+        c, s = np.cos(angles[:, j]), np.sin(angles[:, j])
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        link = np.zeros((count, 4, 4))
+        link[:, 0] = np.stack([c, -s * ca, s * sa, a * c], axis=-1)
+        link[:, 1] = np.stack([s, c * ca, -c * sa, a * s], axis=-1)
+        link[:, 2] = (0.0, sa, ca, d)
+        link[:, 3] = (0.0, 0.0, 0.0, 1.0)
+        frames[:, j + 1] = frames[:, j] @ link
+    return frames
