@@ -1,4 +1,8 @@
-"""SIFT features, FLANN matching with Lowe's ratio test, RANSAC homographies (section 4.3)."""
+"""SIFT features, exact 2-NN matching with Lowe's ratio test, RANSAC homographies.
+
+The paper (section 4.3) matches with FLANN; the exact matcher here finds the neighbours FLANN
+approximates, and unlike FLANN's randomised trees gives the same matches in any process.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +13,6 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = ["HomographyFit", "Matches", "fit_homography", "sift_matches"]
-
-#: FLANN's randomised k-d tree index (FLANN_INDEX_KDTREE).
-_FLANN_KDTREE = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,7 +61,7 @@ def sift_matches(
     contrast_threshold: float = 0.04,
     max_shift: float | None = None,
 ) -> Matches:
-    """SIFT keypoints in both images, FLANN k-d tree 2-NN matching, Lowe's ratio test.
+    """SIFT keypoints in both images, exact 2-NN matching, Lowe's ratio test.
 
     Args:
         src: Grey uint8 source image.
@@ -74,7 +75,7 @@ def sift_matches(
             more keypoints on weak texture).
         max_shift: Guided matching: when the two images are already roughly aligned, a
             match must lie within this many px of its source position, and the ratio test
-            compares only candidates within it (FLANN returns the 10 nearest descriptors).
+            compares only candidates within it (the matcher returns the 10 nearest descriptors).
 
     Returns:
         The matches (possibly none).
@@ -87,9 +88,14 @@ def sift_matches(
     empty = np.zeros((0, 2), dtype=np.float32)
     if des1 is None or des2 is None or len(kp1) < 2 or len(kp2) < 2:
         return Matches(empty, empty, len(kp1), len(kp2))
-    flann = cv2.FlannBasedMatcher({"algorithm": _FLANN_KDTREE, "trees": 5}, {"checks": 64})
+    # Exact nearest neighbours, not FLANN's randomised k-d trees: those draw from the C
+    # library's process-wide rand(), so the matches (and the registration, and every figure
+    # after it) depended on what else the process had matched before; a long-running daemon
+    # registered the same scan differently from one cycle to the next. A thousand SIFT
+    # descriptors a side is a few milliseconds of brute force.
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
     k = 2 if max_shift is None else min(10, len(kp2))
-    pairs = flann.knnMatch(des1.astype(np.float32), des2.astype(np.float32), k=k)
+    pairs = matcher.knnMatch(des1.astype(np.float32), des2.astype(np.float32), k=k)
     if max_shift is not None:
         pairs = [
             [m for m in p if _distance(kp1[m.queryIdx].pt, kp2[m.trainIdx].pt) < max_shift]

@@ -1,7 +1,7 @@
 """The paper's registration (section 4.3): homography mosaic of the passes, then onto the ToF.
 
-Passes are joined from the centre pass outward: each new pass is matched (SIFT, FLANN,
-ratio test) to the mosaic so far, its RANSAC homography maps it onto the canvas, and the
+Passes are joined from the centre pass outward: each new pass is matched (SIFT, exact nearest
+neighbours, ratio test) to the mosaic so far, its RANSAC homography maps it onto the canvas, and the
 canvas grows by the translation ``t`` that keeps every warped pass in bounds
 (``H' = t H``, applied to every pass already placed). The mosaic is then matched to the
 Gaussian-blurred ToF image, which the paper found to match the lower-resolution

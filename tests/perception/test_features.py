@@ -81,3 +81,21 @@ def test_no_fiducials_give_no_matches():
 
     plain = np.full((100, 100), 128, dtype=np.uint8)
     assert len(fiducial_matches(plain, plain)) == 0
+
+
+def test_matches_do_not_depend_on_the_process_wide_random_state() -> None:
+    # FLANN's randomised k-d trees draw from the C library's rand(): a daemon that had
+    # matched other scenes before (or anything else that called rand()) matched this pair
+    # differently. The matches must be a function of the two images alone.
+    import ctypes
+
+    libc = ctypes.CDLL(None)
+    src = _texture(240, 320, seed=3)
+    dst = np.roll(src, (7, -11), axis=(0, 1))
+    runs = []
+    for state in (1, 12345, 987654321):
+        libc.srand(state)
+        m = sift_matches(src, dst, n_features=1000)
+        runs.append((m.src.tobytes(), m.dst.tobytes()))
+    assert len(runs[0][0]) > 0
+    assert runs[0] == runs[1] == runs[2]
