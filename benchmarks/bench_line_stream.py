@@ -21,7 +21,7 @@ Then the checks of the written pass: the ENVI file, opened with spectral, holds 
 equal to those sent, in order, and the camera's sequence numbers are consecutive.
 
 Both processes raise glibc's mmap and trim thresholds as `clutterscope daemon` and
-`clutterscope driver serve` do (`clutterscope.orchestrator._bus.tune_allocator`); --untuned
+`clutterscope driver serve` do (`clutterscope.orchestrator._memory.tune_allocator`); --untuned
 keeps glibc's defaults, for the comparison. --profile DIR writes cProfile statistics of both
 processes.
 
@@ -59,7 +59,8 @@ from clutterscope.drivers import (
     SimClock,
 )
 from clutterscope.drivers.mock import MockPushbroom
-from clutterscope.orchestrator._bus import Bus, Request, tune_allocator
+from clutterscope.orchestrator._bus import Bus, Request
+from clutterscope.orchestrator._memory import tune_allocator
 from clutterscope.orchestrator._nodes import DriverNode
 from clutterscope.orchestrator._proxies import PushbroomProxy
 from clutterscope.orchestrator._runstore import EnviLineWriter, RunStore
@@ -74,7 +75,7 @@ READY = "ready"
 
 
 def loopback(*, listen: int | None = None, connect: int | None = None) -> zenoh.Config:
-    """Peer mode on 127.0.0.1, scouting off, endpoints said explicitly (ZENOH.md)."""
+    """Peer mode on 127.0.0.1, scouting off, endpoints said explicitly (no discovery)."""
     config = zenoh.Config()
     config.insert_json5("mode", '"peer"')
     config.insert_json5("scouting/multicast/enabled", "false")

@@ -1,15 +1,15 @@
 """The Zenoh bus: one session, JSON RPC over queryables, publications, liveliness, in asyncio.
 
-Key space (ARCHITECTURE.md): ``clutterscope/<cell>/<component>/...`` with ``state``
-(publication, retained by a queryable on the same key), ``rpc/<verb>`` (queryable, JSON in,
-JSON or bytes out, errors as error replies with a code and a message), ``events``
-(publication, JSON), ``data/<stream>`` (publication, binary frames) and the liveliness token
-``alive/<kind>/<version>``.
+Key space (docs/architecture.md, "The Zenoh key space"):
+``clutterscope/<cell>/<component>/...`` with ``state`` (publication, retained by a queryable
+on the same key), ``rpc/<verb>`` (queryable, JSON in, JSON or bytes out, errors as error
+replies with a code and a message), ``events`` (publication, JSON), ``data/<stream>``
+(publication, binary frames) and the liveliness token ``alive/<kind>/<version>``.
 
 Zenoh runs its callbacks on its own threads, and `Session.get` blocks the calling thread
-(ZENOH.md). So every callback here only copies the payload and hands it to the event loop with
-`call_soon_threadsafe`, and every blocking call (`open`, `get`, `close`) runs in a worker
-thread; neither side ever waits on the other.
+until its replies are in or its timeout passes. So every callback here only copies the
+payload and hands it to the event loop with `call_soon_threadsafe`, and every blocking call
+(`open`, `get`, `close`) runs in a worker thread; neither side ever waits on the other.
 
 A request's fate is one of four, told apart as `RemoteError` (an error reply),
 `RequestTimeout` (a responder exists but said nothing in time: Zenoh's own "Timeout" error
@@ -22,11 +22,9 @@ reply itself.
 from __future__ import annotations
 
 import asyncio
-import functools
 import json
 import logging
 import math
-import os
 import threading
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
@@ -38,6 +36,7 @@ import numpy as np
 import zenoh
 
 from ._errors import NoResponder, RemoteError, RequestTimeout
+from ._tasks import TaskSet
 
 __all__ = [
     "KEY_ROOT",
@@ -46,10 +45,9 @@ __all__ = [
     "Request",
     "RpcError",
     "RpcHandler",
+    "Served",
     "Subscription",
     "dumps",
-    "release_free_memory",
-    "tune_allocator",
 ]
 
 logger = logging.getLogger(__name__)
@@ -67,82 +65,6 @@ JSON = "application/json"
 BINARY = "application/octet-stream"
 
 T = TypeVar("T")
-
-
-@functools.cache
-def _glibc() -> Any:
-    """The C library through ctypes on Linux, else None (its allocator calls are glibc's)."""
-    import ctypes
-    import ctypes.util
-    import sys
-
-    name = ctypes.util.find_library("c")
-    if not sys.platform.startswith("linux") or name is None:
-        return None
-    try:
-        return ctypes.CDLL(name)
-    except OSError as exc:
-        logger.debug("the C library cannot be loaded: %s", exc)
-        return None
-
-
-def tune_allocator() -> None:
-    """Keep freed line-sized buffers in the process heap, in one arena (glibc only).
-
-    glibc returns each freed 350 KB pushbroom buffer to the kernel, so the next line's
-    buffers fault their pages in again: 155 page faults and ~0.4 ms of a driver node's time
-    per line (benchmarks/bench_line_stream.py). Raising the mmap and trim thresholds keeps
-    them in the heap.
-
-    The raised trim threshold (256 MiB) is larger than a thread arena's 64 MiB heap, so a
-    thread arena never shrinks its top chunk on free, and ``malloc_trim`` shrinks only the
-    main arena's top: memory a worker thread freed at the top of its arena stayed resident for
-    good. With one arena per thread (up to 16 on 2 cores), a daemon's RSS climbed ~75 MiB
-    over a 20-cycle soak, and its thread-arena heaps held 271 MiB after cycle 1 and 347 MiB
-    after cycle 10 while its main heap stayed flat (benchmarks/bench_soak.py). So every
-    thread allocates from the main arena, which `release_free_memory` trims whole: the same
-    soak then held 758 MiB after cycle 1 and 758 MiB after cycle 10, with no slower cycles
-    (threads keep their own caches of small blocks, which take no lock). An operator's
-    ``MALLOC_ARENA_MAX`` or ``glibc.malloc.arena_max`` tunable is left in force.
-
-    The daemon and driver-node commands call this at start, before they start threads: a
-    thread that allocated earlier keeps the arena it was given.
-    """
-    libc = _glibc()
-    if libc is None:
-        return
-    # glibc's <malloc.h> parameter numbers
-    m_trim_threshold, m_mmap_threshold, m_arena_max = -1, -3, -8
-    try:
-        libc.mallopt(m_mmap_threshold, 4 << 20)
-        libc.mallopt(m_trim_threshold, 256 << 20)
-        if "MALLOC_ARENA_MAX" not in os.environ and "arena_max" not in os.environ.get(
-            "GLIBC_TUNABLES", ""
-        ):
-            libc.mallopt(m_arena_max, 1)
-    except AttributeError as exc:  # not glibc (musl has no mallopt)
-        logger.debug("mallopt not available: %s", exc)
-
-
-def release_free_memory() -> bool:
-    """Hand the heap's free pages back to the kernel (glibc's ``malloc_trim``); False elsewhere.
-
-    With `tune_allocator`'s high trim threshold the memory a cycle freed (scan cubes, detector
-    buffers) stays resident: a daemon's RSS would climb for several cycles towards the sum of
-    its peaks. The daemon calls this when a cycle ends, an idle moment, so a cycle's transient
-    memory is returned. ``malloc_trim`` releases the free pages inside every arena but shrinks
-    only the main arena's top, which is why `tune_allocator` keeps all threads in that arena.
-    Takes milliseconds; call it off the event loop.
-    """
-    libc = _glibc()
-    if libc is None:
-        return False
-    try:
-        libc.malloc_trim(0)
-    except AttributeError as exc:  # not glibc
-        logger.debug("malloc_trim not available: %s", exc)
-        return False
-    return True
 
 
 def _jsonable(value: Any) -> Any:
@@ -267,6 +189,47 @@ class TimeHold(Protocol):
         ...
 
 
+class Served:
+    """What one `Bus.serve` serves: its queryable and the tasks handling its requests.
+
+    Each request is handled in a task of its own (requests run concurrently), held here
+    until it ends. `aclose` ends the serving; the bus closes whatever is still served when
+    it closes.
+
+    Attributes:
+        component: The component whose verbs are served.
+    """
+
+    def __init__(self, component: str) -> None:
+        self.component = component
+        self._handlers = TaskSet(f"{component} requests")
+        self._queryable: zenoh.Queryable[None] | None = None
+
+    def __repr__(self) -> str:
+        return f"Served({self.component!r}, in_flight={len(self._handlers)})"
+
+    @property
+    def handlers(self) -> TaskSet:
+        """The tasks of the requests in progress."""
+        return self._handlers
+
+    async def aclose(self, *, grace: float = 0.0) -> None:
+        """Stop serving and wait for the requests in progress to end.
+
+        From now on a request that arrives gets an ``unavailable`` error reply, then no
+        reply at all once the queryable is gone. Requests in progress get `grace` seconds to
+        finish, then are cancelled (their callers get a ``cancelled`` error reply).
+        Idempotent.
+        """
+        await self._handlers.aclose(grace=grace)
+        queryable, self._queryable = self._queryable, None
+        if queryable is not None:
+            try:
+                queryable.undeclare()  # type: ignore[no-untyped-call]
+            except zenoh.ZError as exc:  # the session may already be closed
+                logger.debug("undeclaring %s's queryable: %s", self.component, exc)
+
+
 class Bus:
     """One Zenoh session for one cell, used from asyncio.
 
@@ -274,7 +237,8 @@ class Bus:
         config: The session's Zenoh configuration.
         cell: The cell name, the second chunk of every key.
 
-    `async with Bus(config, cell) as bus:` opens the session; leaving undeclares everything
+    `async with Bus(config, cell) as bus:` opens the session; leaving cancels the requests
+    still being handled and waits for their handlers (`Served.aclose`), undeclares everything
     declared through it and closes the session. Single use.
     """
 
@@ -287,6 +251,7 @@ class Bus:
         self._subscriptions: list[Subscription[Any]] = []
         self._used = False
         self._time_holds: list[TimeHold] = []
+        self._served: list[Served] = []
 
     def __repr__(self) -> str:
         return f"Bus(cell={self.cell!r}, open={self._session is not None})"
@@ -319,7 +284,10 @@ class Bus:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        """Undeclare everything and close the session."""
+        """End the requests in progress, undeclare everything and close the session."""
+        for served in reversed(self._served):
+            await served.aclose()
+        self._served.clear()
         for sub in self._subscriptions:
             sub.close()
         for entity in reversed(self._declared):
@@ -365,17 +333,24 @@ class Bus:
         handlers: Mapping[str, RpcHandler],
         *,
         max_in_flight: int = MAX_IN_FLIGHT,
-    ) -> None:
-        """Answer ``<component>/rpc/<verb>`` for every verb in `handlers`.
+    ) -> Served:
+        """Answer ``<component>/rpc/<verb>`` for every verb in `handlers`, until closed.
 
         Malformed requests (not JSON, not an object, too large), unknown verbs and a full
         in-flight budget get error replies; a handler's `RpcError` becomes its error reply and
         any other exception an `internal` one, logged. Nothing a request carries can stop the
-        queryable.
+        queryable. Each request is handled in a task of the returned `Served`, which
+        `Served.aclose` (or leaving the bus) ends.
         """
         in_flight = 0
         counter = threading.Lock()  # `in_flight` is raised on Zenoh's threads, lowered on the loop
         prefix = self.key(component, "rpc") + "/"
+        served = Served(component)
+
+        def finished() -> None:
+            nonlocal in_flight
+            with counter:
+                in_flight -= 1
 
         def reply_error(query: zenoh.Query, code: str, message: str, **detail: Any) -> None:
             try:
@@ -386,7 +361,6 @@ class Bus:
                 query.drop()  # type: ignore[no-untyped-call]
 
         async def handle(query: zenoh.Query, verb: str, params: dict[str, Any]) -> None:
-            nonlocal in_flight
             try:
                 result = await handlers[verb](Request(verb, params))
                 payload, encoding = (
@@ -396,12 +370,14 @@ class Bus:
                 query.drop()  # type: ignore[no-untyped-call]
             except RpcError as exc:
                 reply_error(query, exc.code, exc.message, **exc.detail)
+            except asyncio.CancelledError:  # the component stops serving
+                reply_error(query, "cancelled", f"{component} stopped before {verb!r} was done")
+                raise
             except Exception as exc:  # the backstop of a bus handler: reply, log, keep serving
                 logger.exception("%s: handler %r failed", component, verb)
                 reply_error(query, "internal", f"{type(exc).__name__}: {exc}")
             finally:
-                with counter:
-                    in_flight -= 1
+                finished()
 
         def on_query(query: zenoh.Query) -> None:
             # Zenoh's thread: parse cheaply, then hand over to the loop.
@@ -438,11 +414,17 @@ class Bus:
             traffic.debug("rpc %s %s", key, params)
 
             def start() -> None:
-                asyncio.ensure_future(handle(query, verb, params))
+                if served.handlers.closed:
+                    reply_error(query, "unavailable", f"{component} is shutting down")
+                    finished()
+                    return
+                served.handlers.spawn(handle(query, verb, params), name=f"{component}-{verb}")
 
             self._deliver(start)
 
-        self._declared.append(self.session.declare_queryable(prefix + "*", on_query))
+        served._queryable = self.session.declare_queryable(prefix + "*", on_query)
+        self._served.append(served)
+        return served
 
     def serve_value(self, key: str, value: Callable[[], Any]) -> None:
         """Answer queries on `key` with `value()` as JSON (a retained state, a health check).

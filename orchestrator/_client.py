@@ -2,8 +2,9 @@
 
 `DaemonClient` opens its own session (to the daemon's endpoint, or through the cell's
 router), checks the daemon's unprotected health key first so that "nobody is there" and
-"you are not permitted" become different messages (Zenoh answers both with silence,
-ZENOH.md), then sends the verbs and follows ``orchestrator/events``.
+"you are not permitted" become different messages (Zenoh answers both with silence: a
+denied query and a query nobody serves both get zero replies), then sends the verbs and
+follows ``orchestrator/events``.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ from typing import Any, Self
 import zenoh
 
 from ._bus import Bus, Subscription
-from ._daemon import ORCHESTRATOR
 from ._errors import NoResponder, RemoteError, RequestTimeout, UserError
+from ._keys import ORCHESTRATOR
 
 __all__ = ["CYCLE_END_EVENTS", "DaemonClient"]
 

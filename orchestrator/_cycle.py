@@ -198,7 +198,10 @@ class CycleRunner:
         self._commanded = []
         self._resume.set()
         self._cycle_started = time.monotonic()
+        # The runner owns the cycle's task: `abort`, `estop`, `interrupt` and `wait` await it,
+        # and a failure of the cycle's own backstop (run.json unwritable) is logged here.
         self._task = asyncio.create_task(self._cycle(run, spec), name=f"cycle-{run.run_id}")
+        self._task.add_done_callback(_log_failure)
         return run
 
     def pause(self) -> None:
@@ -343,7 +346,11 @@ class CycleRunner:
                 emit=self._publish,
                 seed=spec.seed,
             )
-            monitor = asyncio.create_task(self._watch_interlocks(asyncio.current_task()))
+            # Owned by this block: cancelled and awaited in its `finally`; its own failure
+            # faults the cycle (`_watch_interlocks`).
+            monitor = asyncio.create_task(
+                self._watch_interlocks(asyncio.current_task()), name=f"interlocks-{run.run_id}"
+            )
             for name in STAGES:
                 if name != STAGES[0]:
                     await self._checkpoint(f"before {name}")
@@ -478,7 +485,7 @@ class CycleRunner:
                 )
 
     async def _watch_interlocks(self, cycle: asyncio.Task[Any] | None) -> None:
-        """Fault the cycle as soon as an interlock trips."""
+        """Fault the cycle as soon as an interlock trips, or the checks themselves fail."""
         while True:
             await asyncio.sleep(_INTERLOCK_PERIOD)
             scanning = self.state in (CycleState.SCANNING, CycleState.RESCANNING)
@@ -486,10 +493,22 @@ class CycleRunner:
                 self._check_interlocks(scanning=scanning)
             except Interlock as exc:
                 logger.error("interlock: %s", exc)
-                if cycle is not None and self._cancel_reason is None and not self._finishing:
-                    self._cancel_reason = ("fault", f"interlock: {exc}")
-                    cycle.cancel()
+                self._fault(cycle, f"interlock: {exc}")
                 return
+            except Exception as exc:  # no cycle runs on without its interlocks
+                logger.exception("the interlock checks failed")
+                self._fault(cycle, f"the interlock checks failed: {_describe(exc)}")
+                return
+
+    def _fault(self, cycle: asyncio.Task[Any] | None, cause: str) -> None:
+        if cycle is not None and self._cancel_reason is None and not self._finishing:
+            self._cancel_reason = ("fault", cause)
+            cycle.cancel()
+
+
+def _log_failure(task: asyncio.Task[Any]) -> None:
+    if not task.cancelled() and (exc := task.exception()) is not None:
+        logger.error("%s failed", task.get_name(), exc_info=exc)
 
 
 def _describe(exc: BaseException) -> str:

@@ -22,7 +22,8 @@ import asyncio
 import logging
 import platform
 import time
-from contextlib import AsyncExitStack
+from collections.abc import AsyncIterator
+from contextlib import AsyncExitStack, asynccontextmanager
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -32,10 +33,12 @@ from pydantic import Field
 from clutterscope.drivers import DriverError, Lifecycle
 from clutterscope.plugins import PluginError, PluginRegistry, load_registry
 
-from ._bus import Bus, Request, RpcError, dumps, release_free_memory
+from ._bus import Bus, Request, RpcError, Served, dumps
 from ._config import DRIVER_KINDS, DaemonConfig, zenoh_config
 from ._cycle import CycleRunner, CycleSpec, Interlock
 from ._errors import BusError, TransitionError
+from ._keys import ORCHESTRATOR
+from ._memory import release_free_memory
 from ._nodes import PROTOCOL_VERSION, DriverNode, Params, parse_params
 from ._proxies import PROXIES, DriverProxy
 from ._runstore import RunStore, RunStoreError, list_runs
@@ -43,12 +46,10 @@ from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
 from ._stages import CellDrivers, CycleContext, CycleSettings
 from ._truth import SimulatedTruth
 
-__all__ = ["ORCHESTRATOR", "Daemon", "software_versions"]
+__all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
 
 logger = logging.getLogger(__name__)
 
-ORCHESTRATOR = "orchestrator"
-"""The daemon's component name on the bus."""
 
 _STATE_HEARTBEAT = 1.0
 # The runner's last event of a cycle, whatever its outcome; the daemon is idle after it.
@@ -140,7 +141,7 @@ class Daemon:
         self._events: Any = None
         self._state_pub: Any = None
         self._interrupted: list[str] = []
-        self._background: set[asyncio.Task[Any]] = set()
+        self._tasks: asyncio.TaskGroup | None = None  # the serving block's background work
         self._cell_nodes: list[DriverNode] = []  # the embedded simulated cell's five nodes
         self._starting = asyncio.Lock()  # one `start` (and its fresh pile) at a time
 
@@ -174,20 +175,27 @@ class Daemon:
                 publish=self._publish,
                 liveliness=lambda: sorted(k for k, p in self._proxies.items() if not p.alive),
             )
-            stack.push_async_callback(self._shutdown_cycle)
-            self._serve_verbs(bus)
+            verbs = self._serve_verbs(bus)
             bus.declare_token(bus.key(ORCHESTRATOR, "alive", ORCHESTRATOR, PROTOCOL_VERSION))
-            heartbeat = asyncio.create_task(self._heartbeat(), name="orchestrator-state")
-            watcher = asyncio.create_task(self._watch_nodes(), name="orchestrator-nodes")
-            self.ready.set()
-            logger.info("daemon serving cell %r", self.config.cell)
             try:
-                await stop.wait()
+                # The serving block owns its background work: the state heartbeat, the node
+                # watch and each cycle end's memory release. Should the node watch fail, the
+                # daemon stops with its error rather than serve on without it.
+                async with asyncio.TaskGroup() as tasks:
+                    self._tasks = tasks
+                    loops = (
+                        tasks.create_task(self._heartbeat(), name="orchestrator-state"),
+                        tasks.create_task(self._watch_nodes(), name="orchestrator-nodes"),
+                    )
+                    self.ready.set()
+                    logger.info("daemon serving cell %r", self.config.cell)
+                    try:
+                        await stop.wait()
+                    finally:
+                        logger.info("daemon stopping")
+                        await self._stop_serving(verbs, loops)
             finally:
-                heartbeat.cancel()
-                watcher.cancel()
-                await asyncio.gather(heartbeat, watcher, return_exceptions=True)
-                logger.info("daemon stopping")
+                self._tasks = None
 
     # -- start-up ------------------------------------------------------------------------
 
@@ -274,7 +282,7 @@ class Daemon:
             self._proxies[kind] = proxy
 
     async def _make_context(self, run: RunStore, spec: CycleSpec) -> CycleContext:
-        from clutterscope.drivers.mock import CellGeometry
+        from clutterscope.core import CellGeometry
 
         assert self.bus is not None and self.runner is not None
         truth = None
@@ -301,8 +309,8 @@ class Daemon:
 
     # -- verbs ---------------------------------------------------------------------------
 
-    def _serve_verbs(self, bus: Bus) -> None:
-        bus.serve(
+    def _serve_verbs(self, bus: Bus) -> Served:
+        verbs = bus.serve(
             ORCHESTRATOR,
             {
                 "start": self._start,
@@ -324,6 +332,7 @@ class Daemon:
             bus.key(ORCHESTRATOR, "health"),
             lambda: {"ok": True, "cell": self.config.cell, "protocol": PROTOCOL_VERSION},
         )
+        return verbs
 
     def _simple(self, verb: Any) -> Any:
         async def handler(request: Request) -> dict[str, Any]:
@@ -474,17 +483,39 @@ class Daemon:
             logger.exception("publishing %s failed", name)
         self.registry.notify(event)
         if name in _CYCLE_ENDS:
-            self._in_background(asyncio.to_thread(release_free_memory))
+            self._release_memory_later()
 
-    def _in_background(self, work: Any) -> None:
-        task = asyncio.get_running_loop().create_task(work)
-        self._background.add(task)  # the loop keeps only weak references to tasks
-        task.add_done_callback(self._background.discard)
+    def _release_memory_later(self) -> None:
+        """Trim the heap in a worker thread, as a task of the serving block."""
+        tasks = self._tasks
+        if tasks is None:  # not serving (a runner driven without `serve`)
+            return
+        try:
+            tasks.create_task(self._release_memory(), name="orchestrator-trim")
+        except RuntimeError as exc:  # the block is ending: the process is about to exit
+            logger.debug("no memory release: %s", exc)
+
+    @staticmethod
+    async def _release_memory() -> None:
+        try:
+            await asyncio.to_thread(release_free_memory)
+        except Exception:  # memory left resident is no reason to stop serving
+            logger.exception("releasing free memory after the cycle failed")
 
     async def _heartbeat(self) -> None:
+        failing = False
         while True:
             await asyncio.sleep(_STATE_HEARTBEAT)
-            self._state_pub.put(dumps(self._state_snapshot()))
+            try:
+                self._state_pub.put(dumps(self._state_snapshot()))
+            except Exception:  # a missed beat: the next one may get through
+                if not failing:
+                    logger.exception("publishing the state heartbeat failed")
+                failing = True
+            else:
+                if failing:
+                    logger.info("the state heartbeat is published again")
+                failing = False
 
     async def _watch_nodes(self) -> None:
         """Fault a running cycle at once when a driver node's liveliness goes."""
@@ -498,6 +529,18 @@ class Daemon:
             if new and self.runner is not None and self.runner.busy:
                 await self.runner.interrupt(f"driver node(s) lost: {', '.join(sorted(new))}")
 
+    async def _stop_serving(self, verbs: Served, loops: tuple[asyncio.Task[None], ...]) -> None:
+        """The end of the serving block: no more verbs, no loops, no cycle.
+
+        Verbs in progress (an estop stopping the devices) get the stop timeout to finish
+        before they are cancelled; a start among them may begin a cycle, which is aborted
+        next. The block then waits for the cycle end's memory release.
+        """
+        for loop in loops:
+            loop.cancel()
+        await verbs.aclose(grace=self.config.timeouts.stop)
+        await self._shutdown_cycle()
+
     async def _shutdown_cycle(self) -> None:
         runner = self.runner
         if runner is not None and runner.busy:
@@ -505,5 +548,33 @@ class Daemon:
                 await runner.abort("the daemon is shutting down")
             except (TransitionError, DriverError, BusError) as exc:
                 logger.error("aborting the cycle on shutdown: %s", exc)
-        # A cycle's end leaves its memory release running in a thread; let it finish.
-        await asyncio.gather(*self._background, return_exceptions=True)
+        if runner is not None:
+            await runner.wait()
+
+
+@asynccontextmanager
+async def serving_daemon(config: DaemonConfig) -> AsyncIterator[Daemon]:
+    """A daemon serving in this process for the block (`demo`, `evaluate`, tests).
+
+    The block owns the daemon's task: it is ready (its nodes up, its verbs answering) when the
+    block starts, and stopped and awaited when the block ends, however it ends.
+
+    Raises:
+        Exception: What the daemon's start-up raised, if it failed before serving.
+    """
+    daemon = Daemon(config)
+    stop = asyncio.Event()
+    serving = asyncio.create_task(daemon.serve(stop), name="daemon")
+    try:
+        ready = asyncio.create_task(daemon.ready.wait(), name="daemon-ready")
+        try:
+            await asyncio.wait({ready, serving}, return_when=asyncio.FIRST_COMPLETED)
+        finally:  # the wait is this block's own: it ends here
+            ready.cancel()
+            await asyncio.gather(ready, return_exceptions=True)
+        if serving.done():
+            serving.result()  # raises the start-up failure
+        yield daemon
+    finally:
+        stop.set()
+        await serving

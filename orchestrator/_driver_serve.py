@@ -35,6 +35,7 @@ from ._config import DaemonConfig, zenoh_config
 from ._errors import UserError
 from ._nodes import DriverNode
 from ._simnode import serve_truth, simulated_cell
+from ._tasks import TaskSet
 from ._truth import SimulatedTruth
 
 __all__ = ["BusFollower", "serve_driver"]
@@ -61,10 +62,10 @@ class BusFollower:
         self._rail: dict[str, Any] = {}
         self._arm: dict[str, Any] = {}
         self._lamp: dict[str, Any] = {}
-        self._tasks: list[asyncio.Task[None]] = []
+        self._tasks = TaskSet("bus follower")
         for name, target in (("rail", self._rail), ("arm", self._arm), ("lamp", self._lamp)):
             sub = bus.subscribe(bus.key(name, "state"), _state, maxsize=2)
-            self._tasks.append(asyncio.create_task(self._follow(sub, target)))
+            self._tasks.spawn(self._follow(sub, target), name=f"follow-{name}")
 
     @staticmethod
     async def _follow(sub: Any, target: dict[str, Any]) -> None:
@@ -73,10 +74,9 @@ class BusFollower:
                 target.clear()
                 target.update(state)
 
-    def close(self) -> None:
-        """Stop following."""
-        for task in self._tasks:
-            task.cancel()
+    async def aclose(self) -> None:
+        """Stop following (the subscriptions end with the bus)."""
+        await self._tasks.aclose()
 
     @property
     def rail(self) -> BusFollower:
@@ -155,7 +155,7 @@ async def serve_driver(
                 )
             follower = BusFollower(bus) if kind in ("pushbroom", "tof") else None
             if follower is not None:
-                stack.callback(follower.close)
+                stack.push_async_callback(follower.aclose)
             cell = simulated_cell(sim, follow=follower)
             await stack.enter_async_context(cell)
             device: Lifecycle = getattr(cell, kind)

@@ -1,7 +1,7 @@
 """Errors of the orchestrator layer.
 
 ```
-Exception
+clutterscope.core.ClutterscopeError
 ├── UserError              bad input the user can fix: the CLI prints one line, exits 2
 ├── BusError               a request over Zenoh did not get a good answer
 │   ├── NoResponder        nobody answered: not running, or not permitted (ACL)
@@ -13,6 +13,8 @@ Exception
 
 from __future__ import annotations
 
+from clutterscope.core import ClutterscopeError
+
 __all__ = [
     "BusError",
     "NoResponder",
@@ -23,11 +25,11 @@ __all__ = [
 ]
 
 
-class UserError(Exception):
+class UserError(ClutterscopeError):
     """Bad input (a path, a name, a parameter): reported as one line, exit status 2."""
 
 
-class BusError(Exception):
+class BusError(ClutterscopeError):
     """A request over the bus did not get a good answer.
 
     Attributes:
@@ -42,7 +44,8 @@ class BusError(Exception):
 class NoResponder(BusError):  # noqa: N818 -- it names the situation, as Zenoh does
     """No queryable answered: the component is not running, or the ACL refused the request.
 
-    Zenoh gives zero replies in both cases (ZENOH.md), so the message says both.
+    Zenoh gives zero replies in both cases (a denied query is indistinguishable from one
+    nobody serves), so the message says both.
     """
 
 
@@ -67,5 +70,5 @@ class RemoteError(BusError):
         return f"{super().__str__()} [{self.code}]"
 
 
-class TransitionError(Exception):
+class TransitionError(ClutterscopeError):
     """A state-machine transition the table does not allow."""

@@ -6,8 +6,8 @@ are those of the whole loop: registration, detection, planning and the pushes' p
 Table 1 is the exposed-anomaly change (visible anomaly pixels in the ToF home view from the
 simulation's ground truth, before and after the pushes); Table 2 is the detector's AUC of ROC
 and PR on the registered scene against the ground-truth mask. `--ablation` also scores each
-cycle's registered scene with the detector trained on the whole cube (paper.md section 8.4),
-offline on the same data, so the comparison is like for like.
+cycle's registered scene with the detector trained on the whole cube (the paper's section
+8.4), offline on the same data, so the comparison is like for like.
 
 Every cycle starts from a fresh pile and the simulated cell as it was made (clock, lamp,
 rail and arm included), so one scenario and seed give the same figures whatever ran before;
@@ -43,7 +43,7 @@ PAPER_TABLE_1: dict[str, tuple[int, int, float]] = {
     "lemons-fakes": (383_116, 813_200, 112.26),
     "blocks": (231_724, 372_970, 60.95),
 }
-"""paper.md Table 1: pre-motion pixels, post-motion pixels, change %."""
+"""The paper's Table 1: pre-motion pixels, post-motion pixels, change %."""
 
 PAPER_TABLE_2: dict[str, tuple[float, float]] = {
     "lemons-bags": (0.97, 0.483),
@@ -51,7 +51,7 @@ PAPER_TABLE_2: dict[str, tuple[float, float]] = {
     "lemons-fakes": (0.98, 0.718),
     "blocks": (0.94, 0.413),
 }
-"""paper.md Table 2: AUC ROC, AUC PR."""
+"""The paper's Table 2: AUC ROC, AUC PR."""
 
 
 @dataclass(frozen=True)
@@ -215,24 +215,17 @@ async def evaluate_scenarios(
 
     from ._client import DaemonClient
     from ._config import ZenohSettings, default_config, zenoh_config
-    from ._daemon import Daemon
+    from ._daemon import serving_daemon
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])
     config = default_config().with_overrides([f"run_store.path={runs}"])
     config = config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
-    daemon = Daemon(config)
     if ablation and settings.get("detector", "kmeans-ae") != "kmeans-ae":
         raise UserError("--ablation compares kmeans-ae with and without its first stage")
-    stop = asyncio.Event()
-    serving = asyncio.create_task(daemon.serve(stop))
     outcomes: list[CycleOutcome] = []
-    try:
-        ready = asyncio.create_task(daemon.ready.wait())
-        await asyncio.wait({ready, serving}, return_when=asyncio.FIRST_COMPLETED)
-        if serving.done():
-            serving.result()
+    async with serving_daemon(config):
         client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
         async with DaemonClient(zenoh_config(client_settings), config.cell, timeout=60.0) as client:
             for scenario, seed, repeat in itertools.product(scenarios, seeds, range(repeats)):
@@ -282,7 +275,4 @@ async def evaluate_scenarios(
                     # reported as failed, and the evaluation goes on with the next one.
                     # An estop is the operator's to clear, so ESTOPPED ends the run.
                     await client.call("reset")
-    finally:
-        stop.set()
-        await serving
     return outcomes

@@ -40,7 +40,8 @@ from clutterscope.drivers import (
     Tof,
 )
 
-from ._bus import Bus, Request, RpcError, RpcHandler, dumps
+from ._bus import Bus, Request, RpcError, RpcHandler, Served, dumps
+from ._tasks import TaskSet
 from ._wire import encode_frame, encode_line
 
 __all__ = ["PROTOCOL_VERSION", "DriverNode", "Params", "describe_error", "parse_params"]
@@ -138,8 +139,8 @@ class DriverNode:
             whose lifetime something else owns (the simulated cell enters its five mocks).
 
     `async with DriverNode(...)`: connects the device, then declares the token, the queryables
-    and the state publisher; leaving cancels running jobs, stops and disconnects the device,
-    and withdraws the token.
+    and the state publisher; leaving stops serving the verbs, cancels running jobs and waits
+    for them, stops and disconnects the device, and withdraws the token.
     """
 
     def __init__(
@@ -152,7 +153,8 @@ class DriverNode:
         self.kind = device.kind
         self.backend = backend
         self._jobs: OrderedDict[int, dict[str, Any]] = OrderedDict()
-        self._tasks: set[asyncio.Task[None]] = set()
+        self._job_tasks = TaskSet(f"{name} node jobs")
+        self._loops = TaskSet(f"{name} node")  # the state publisher and the watchdog
         self._ids = itertools.count(1)
         self._stack = AsyncExitStack()
         self._events = bus.publisher(bus.key(name, "events"), reliable=True)
@@ -183,14 +185,17 @@ class DriverNode:
         if self._enter_device:
             await self._stack.enter_async_context(self.device)
         try:
+            # Left in reverse: the verbs stop (no new jobs), the jobs are cancelled and
+            # awaited, the state publisher and the watchdog end, then the device.
+            self._stack.push_async_callback(self._loops.aclose)
+            self._stack.push_async_callback(self._job_tasks.aclose)
             handlers = {**self._verbs(), "job": self._job_status, "describe": self._describe}
-            self.bus.serve(self.name, handlers)
+            verbs: Served = self.bus.serve(self.name, handlers)
+            self._stack.push_async_callback(verbs.aclose)
             self._snapshot = self._state()
             self.bus.serve_value(self.bus.key(self.name, "state"), lambda: self._snapshot)
-            publisher = asyncio.create_task(self._publish_state(), name=f"{self.name}-state")
-            self._stack.push_async_callback(self._cancel, publisher)
-            watchdog = asyncio.create_task(self._watch_orchestrator(), name=f"{self.name}-dog")
-            self._stack.push_async_callback(self._cancel, watchdog)
+            self._loops.spawn(self._publish_state(), name=f"{self.name}-state")
+            self._loops.spawn(self._watch_orchestrator(), name=f"{self.name}-dog")
             self.bus.declare_token(self.bus.key(self.name, "alive", self.kind, PROTOCOL_VERSION))
         except BaseException:
             await self._stack.aclose()
@@ -204,17 +209,8 @@ class DriverNode:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        """Cancel jobs, then stop and disconnect the device."""
-        for task in list(self._tasks):
-            task.cancel()
-        if self._tasks:
-            await asyncio.wait(self._tasks, timeout=2.0)
+        """Stop serving, cancel the jobs and wait for them, then stop and disconnect the device."""
         await self._stack.__aexit__(exc_type, exc, tb)
-
-    @staticmethod
-    async def _cancel(task: asyncio.Task[None]) -> None:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
 
     # -- state ---------------------------------------------------------------------------
 
@@ -257,16 +253,24 @@ class DriverNode:
     async def _publish_state(self) -> None:
         last_sent = 0.0
         previous: dict[str, Any] = {}
+        failing = False
         while True:
             await asyncio.sleep(_STATE_PERIOD)
-            snapshot = self._state()
-            changed = {k: v for k, v in snapshot.items() if k != "time"} != previous
-            now = time.monotonic()
-            if changed or now - last_sent >= _HEARTBEAT:
-                self._snapshot = snapshot
-                previous = {k: v for k, v in snapshot.items() if k != "time"}
-                self._state_pub.put(dumps(snapshot))
-                last_sent = now
+            try:
+                snapshot = self._state()
+                changed = {k: v for k, v in snapshot.items() if k != "time"} != previous
+                now = time.monotonic()
+                if changed or now - last_sent >= _HEARTBEAT:
+                    self._snapshot = snapshot
+                    previous = {k: v for k, v in snapshot.items() if k != "time"}
+                    self._state_pub.put(dumps(snapshot))
+                    last_sent = now
+            except Exception:  # a readback or a put that failed: the next period tries again
+                if not failing:
+                    self._log.exception("%s: publishing the state failed", self.name)
+                failing = True
+            else:
+                failing = False
 
     async def _watch_orchestrator(self) -> None:
         """Stop the device when the orchestrator that commands it leaves the bus.
@@ -297,6 +301,8 @@ class DriverNode:
     def _start_job(
         self, operation: str, work: Callable[[int], Awaitable[dict[str, Any] | None]]
     ) -> dict[str, Any]:
+        if self._job_tasks.closed:
+            raise RpcError("unavailable", f"the {self.name} node is shutting down")
         job = next(self._ids)
         record: dict[str, Any] = {"job": job, "operation": operation, "status": "running"}
         self._jobs[job] = record
@@ -327,9 +333,7 @@ class DriverNode:
                     operation, "completed", job=job, result=result or {}, state=self._snapshot
                 )
 
-        task = asyncio.create_task(run(), name=f"{self.name}-{operation}-{job}")
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        self._job_tasks.spawn(run(), name=f"{self.name}-{operation}-{job}")
         return {"job": job, "accepted": operation}
 
     async def _job_status(self, request: Request) -> dict[str, Any]:

@@ -65,7 +65,8 @@ class DetectResult:
         scores_path: Where `scores.npy` was written, or None when nothing was written.
         heatmap_path: Where the heatmap PNG was written, or None.
         params: The parameters the detector was built with.
-        targets: The top-k push targets (paper.md 8.2), when outputs were written.
+        targets: The top-k push targets (docs/method.md, "Superpixel priorities and
+            targets"), when outputs were written.
         figures: Stage and priority figures written, by name.
     """
 

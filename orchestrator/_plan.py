@@ -2,7 +2,8 @@
 
 The planner is a plugin; the safety check is not: every plan is checked here with
 `check_plan` against the cell's envelope before it is reported as executable, whatever the
-planner claims (ARCHITECTURE.md: safety checks run in the orchestrator, never in a plugin).
+planner claims (docs/architecture.md, "Contracts": safety checks run in the orchestrator,
+never in a plugin).
 """
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import HOME_JOINTS, RAIL_TRAVEL, CellGeometry
 from clutterscope.detectors import SceneError, load_scene, prioritise
 from clutterscope.planners import (
     ArmKinematics,
@@ -30,9 +32,6 @@ from clutterscope.plugins import PluginError, PluginRegistry
 from ._errors import UserError
 from ._offline import staged_output
 
-if TYPE_CHECKING:
-    from clutterscope.drivers.mock import CellGeometry
-
 __all__ = [
     "TRAJECTORIES_NAME",
     "PlanResult",
@@ -43,15 +42,10 @@ __all__ = [
     "simulated_cell_model",
 ]
 
-# The workspace box of the simulated cell, world frame, m: the table in front of the rail.
-_WORKSPACE_MIN = (-0.2, -0.8, 0.0)
-_WORKSPACE_MAX = (0.8, 0.8, 1.2)
-
 
 def simulated_cell_model() -> CellModel:
-    """The planner's model of the simulated cell (drivers' `CellGeometry`), arm at ToF home."""
-    from clutterscope.drivers import RAIL_TRAVEL, Ur3eKinematics
-    from clutterscope.drivers.mock import HOME_JOINTS, CellGeometry
+    """The planner's model of the simulated cell (core's `CellGeometry`), arm at ToF home."""
+    from clutterscope.drivers import Ur3eKinematics
 
     geometry = CellGeometry()
     kinematics = Ur3eKinematics()
@@ -59,23 +53,8 @@ def simulated_cell_model() -> CellModel:
     home = kinematics.inverse(home_pose, HOME_JOINTS)
     if not home.ok:
         raise RuntimeError(f"the simulated cell's home pose has no IK solution: {home.status}")
-    return CellModel(
-        kinematics=kinematics,
-        base_origin=(
-            geometry.base_x,
-            -geometry.rail_direction * geometry.rail_centre,
-            geometry.base_height,
-        ),
-        base_yaw=geometry.base_yaw,
-        rail_axis=(0.0, geometry.rail_direction, 0.0),
-        rail_limits=RAIL_TRAVEL,
-        tip_offset=tuple(float(v) for v in geometry.tool_T_tip[:3, 3]),  # type: ignore[arg-type]
-        base_R_tool_down=geometry.tool_down,  # type: ignore[arg-type]
-        table_height=geometry.mat_top,
-        workspace_min=(_WORKSPACE_MIN[0], _WORKSPACE_MIN[1], geometry.mat_top),
-        workspace_max=_WORKSPACE_MAX,
-        current_joints=tuple(float(v) for v in home.q),  # type: ignore[arg-type]
-        current_rail=home_rail,
+    return cell_model_for(
+        geometry, joints=home.q, rail=home_rail, rail_limits=RAIL_TRAVEL, kinematics=kinematics
     )
 
 
@@ -205,19 +184,15 @@ def cell_model_for(
         raise ValueError(f"joints must be six finite angles, got {q.tolist()}")
     return CellModel(
         kinematics=kinematics if kinematics is not None else Ur3eKinematics(),
-        base_origin=(
-            geometry.base_x,
-            -geometry.rail_direction * geometry.rail_centre,
-            geometry.base_height,
-        ),
+        base_origin=geometry.base_origin,
         base_yaw=geometry.base_yaw,
-        rail_axis=(0.0, geometry.rail_direction, 0.0),
+        rail_axis=geometry.rail_axis,
         rail_limits=(float(rail_limits[0]), float(rail_limits[1])),
         tip_offset=tuple(float(v) for v in geometry.tool_T_tip[:3, 3]),  # type: ignore[arg-type]
-        base_R_tool_down=geometry.tool_down,  # type: ignore[arg-type]
+        base_R_tool_down=geometry.tool_down,
         table_height=geometry.mat_top,
-        workspace_min=(_WORKSPACE_MIN[0], _WORKSPACE_MIN[1], geometry.mat_top),
-        workspace_max=_WORKSPACE_MAX,
+        workspace_min=geometry.workspace_min,
+        workspace_max=geometry.workspace_max,
         current_joints=tuple(float(v) for v in q),  # type: ignore[arg-type]
         current_rail=float(rail),
     )

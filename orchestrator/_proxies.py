@@ -14,7 +14,7 @@ Bus failures map onto the driver errors: no responder -> `DriverConnectError`, a
 that timed out -> `DriverTimeoutError`, an error reply -> the error class the node named.
 """
 
-# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock (STYLE.md 4)
+# ruff: noqa: ASYNC109 -- drivers take `timeout=` in seconds of the device clock, not the loop's
 
 from __future__ import annotations
 
@@ -46,6 +46,7 @@ from clutterscope.drivers import (
 
 from ._bus import Bus, Subscription
 from ._errors import BusError, NoResponder, RemoteError, RequestTimeout
+from ._tasks import TaskSet
 from ._wire import LineFrame, decode_frame, decode_line
 
 __all__ = [
@@ -114,7 +115,10 @@ class DriverProxy:
         self._alive = asyncio.Event()
         self._lost = asyncio.Event()
         self._subs: list[Subscription[Any]] = []
-        self._tasks: list[asyncio.Task[None]] = []
+        # The followers of the subscriptions: one that fails leaves the proxy blind, so its
+        # failure fails the proxy (`_follower_failed`) instead of ending unheard.
+        self._tasks = TaskSet(f"{self.name} proxy", on_failure=self._follower_failed)
+        self._failure: str | None = None
         self._entered = False
 
     def __repr__(self) -> str:
@@ -122,8 +126,8 @@ class DriverProxy:
 
     @property
     def alive(self) -> bool:
-        """Whether the node's liveliness token is present."""
-        return self._alive.is_set() and not self._lost.is_set()
+        """Whether the node's liveliness token is present (and the proxy follows it)."""
+        return self._alive.is_set() and not self._lost.is_set() and self._failure is None
 
     @property
     def state(self) -> Any:
@@ -141,11 +145,9 @@ class DriverProxy:
         self._subs.append(bus.watch_liveliness(bus.key(self.name, "alive", "**")))
         self._on_enter()
         state, events, liveliness = self._subs[:3]
-        self._tasks += [
-            asyncio.create_task(self._follow_state(state)),
-            asyncio.create_task(self._follow_events(events)),
-            asyncio.create_task(self._follow_liveliness(liveliness)),
-        ]
+        self._tasks.spawn(self._follow_state(state), name=f"{self.name}-proxy-state")
+        self._tasks.spawn(self._follow_events(events), name=f"{self.name}-proxy-events")
+        self._tasks.spawn(self._follow_liveliness(liveliness), name=f"{self.name}-proxy-alive")
         try:
             async with asyncio.timeout(self.connect_timeout):
                 await self._alive.wait()
@@ -193,9 +195,7 @@ class DriverProxy:
         await self._close()
 
     async def _close(self) -> None:
-        for task in self._tasks:
-            task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await self._tasks.aclose()
         for sub in self._subs:
             sub.close()
         for waiter in self._waiters.values():
@@ -213,8 +213,13 @@ class DriverProxy:
         """
         if not isinstance(state, dict):
             return
+        try:
+            stamp = float(state.get("time", 0.0))
+        except (TypeError, ValueError):  # a malformed message must not end the following
+            logger.warning("%s: dropping a state whose time is %r", self.name, state.get("time"))
+            return
         held = self._state.get("time")
-        if held is not None and float(state.get("time", 0.0)) < float(held):
+        if held is not None and stamp < float(held):
             return
         self._state = state
 
@@ -250,7 +255,27 @@ class DriverProxy:
                     if not waiter.done():
                         waiter.set_exception(self._lost_error())
 
+    def _follower_failed(self, task: asyncio.Task[Any], exc: BaseException) -> None:
+        """A follower task failed: the proxy is blind to its node, so it counts as lost."""
+        logger.error(
+            "%s: %s failed; the proxy no longer follows its node",
+            self.name,
+            task.get_name(),
+            exc_info=exc,
+        )
+        self._failure = f"{task.get_name()} failed ({type(exc).__name__}: {exc})"
+        for waiter in self._waiters.values():
+            if not waiter.done():
+                waiter.set_exception(self._lost_error())
+
     def _lost_error(self) -> DriverConnectError:
+        if self._failure is not None:
+            return DriverConnectError(
+                f"the {self.kind} proxy of {self.name!r} stopped following its node: "
+                f"{self._failure}",
+                device=self.device,
+                code="proxy_failed",
+            )
         return DriverConnectError(
             f"the {self.kind} node {self.name!r} left the bus",
             device=self.device,
@@ -260,7 +285,7 @@ class DriverProxy:
     def _require(self, what: str) -> None:
         if not self._entered:
             raise RuntimeError(f"{self.device}.{what}: use the proxy inside `async with`")
-        if self._lost.is_set():
+        if self._lost.is_set() or self._failure is not None:
             raise self._lost_error()
 
     async def _call(self, verb: str, params: dict[str, Any] | None = None) -> Any:
@@ -410,8 +435,8 @@ class TofProxy(DriverProxy):
             reliable=True,
         )
         self._subs.append(self._frame_sub)
-        self._tasks.append(asyncio.create_task(self._collect()))
         self._frame_arrived = asyncio.Event()
+        self._tasks.spawn(self._collect(), name=f"{self.name}-proxy-frames")
 
     async def _collect(self) -> None:
         async for job, frame in self._frame_sub:
@@ -458,8 +483,8 @@ class PushbroomProxy(_StoppableProxy):
         self._subs.append(self._line_sub)
         self._queues: dict[int, asyncio.Queue[LineFrame]] = {}
         self._early: defaultdict[int, deque[LineFrame]] = defaultdict(deque)
-        self._tasks.append(asyncio.create_task(self._route()))
         self._wavelengths: FloatArray | None = None
+        self._tasks.spawn(self._route(), name=f"{self.name}-proxy-lines")
 
     async def __aenter__(self) -> Self:
         """As `DriverProxy`, plus the camera's wavelengths."""
@@ -533,8 +558,9 @@ class PushbroomProxy(_StoppableProxy):
                         return_when=asyncio.FIRST_COMPLETED,
                     )
                 finally:
-                    if not get.done():
+                    if not get.done():  # owned by this wait: ended here, taking no line
                         get.cancel()
+                        await asyncio.gather(get, return_exceptions=True)
                 if get in done:
                     frame = get.result()
                     expected = self._check(job, frame, expected)

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import SCAN_FILES, SCENE_FILES, SCENE_MANIFEST, read_scene_manifest
 from clutterscope.detectors import SceneError, load_truth, prioritise
 from clutterscope.perception import (
     NO_PASS,
@@ -76,12 +77,12 @@ FIGURES_DIR = "report"
 #: name takes precedence over the files.
 STAGES: tuple[tuple[str, str | None, str | None], ...] = (
     ("prepare", None, None),
-    ("scan", "scan", "tof_rgb.png"),
-    ("register", "scene", "scene.json"),
+    ("scan", "scan", SCAN_FILES.tof_rgb),
+    ("register", "scene", SCENE_MANIFEST),
     ("detect", "detect", "scores.npy"),
     ("plan", "plan", "plans.json"),
     ("push", "push", "pushes.json"),
-    ("rescan", "rescan", "tof_rgb.png"),
+    ("rescan", "rescan", SCAN_FILES.tof_rgb),
 )
 
 # What a section may meet in a damaged run folder; anything else is a bug and propagates.
@@ -94,7 +95,7 @@ _READ_ERRORS: tuple[type[Exception], ...] = (
     PerceptionError,
 )
 
-# Paper.md's red, green and blue band peaks, and a colour-infrared composite (NIR, red, green).
+# The paper's red, green and blue band peaks, and a colour-infrared composite (NIR, red, green).
 _BAND_RGB_NM = (707.48, 537.04, 477.27)
 _CIR_NM = (860.0, 660.0, 550.0)
 
@@ -673,18 +674,18 @@ class _Report:
         rgb = self.rgb
         if rgb is None:
             return _missing("No ToF image: scan/tof_rgb.png and scene/rgb.png are missing.")
-        depth = _read_npy(self.run_dir / "scan" / "tof_depth.npy")
+        depth = _read_npy(self.run_dir / "scan" / SCAN_FILES.tof_depth)
         if depth is None:
-            depth = _read_npy(self.run_dir / "scene" / "depth.npy")
+            depth = _read_npy(self.run_dir / "scene" / SCENE_FILES["depth"])
         if depth is not None and depth.shape != rgb.shape[:2]:
             depth = None
         save_tof_frame(rgb, depth, self.figures / "tof.png")
         return self._img("tof.png", "The ToF camera's RGB image and depth map from its home pose.")
 
     def _false_colour_section(self) -> str:
-        if (self.run_dir / "scene" / "scene.json").is_file():
+        if (self.run_dir / "scene" / SCENE_MANIFEST).is_file():
             return self._false_colour_from_cube(self.run_dir / "scene")
-        if (self.run_dir / "scan" / "cameras.json").is_file():
+        if (self.run_dir / "scan" / SCAN_FILES.cameras).is_file():
             return _missing("No registered scene: the calibrated passes are shown instead.") + (
                 self._false_colour_from_passes()
             )
@@ -694,8 +695,8 @@ class _Report:
         import spectral.io.envi as envi
         from spectral.utilities.errors import SpyException
 
-        manifest = json.loads((scene / "scene.json").read_text())
-        header = scene / str(manifest.get("files", {}).get("cube", "cube.hdr"))
+        _manifest, files = read_scene_manifest(scene)
+        header = scene / files["cube"]
         try:
             image = envi.open(str(header))
         except SpyException as exc:
@@ -745,7 +746,7 @@ class _Report:
         parts = []
         if record is None:
             parts.append(_missing("No scene/registration.json: registration did not complete."))
-        if (self.run_dir / "scan" / "cameras.json").is_file():
+        if (self.run_dir / "scan" / SCAN_FILES.cameras).is_file():
             parts.append(self._registration_figure(record))
         else:
             parts.append(_missing("No scan/cameras.json: the pass footprints cannot be drawn."))

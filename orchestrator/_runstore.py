@@ -1,6 +1,6 @@
 """The run store: one folder per cycle, with a `run.json` record rewritten atomically.
 
-Layout (ARCHITECTURE.md, "Run store")::
+Layout (docs/architecture.md, "The run store")::
 
     runs/<run-id>/
         run.json        the record below, rewritten atomically on every change
@@ -32,7 +32,8 @@ threads and may record from them.
 
 `EnviLineWriter` writes a raw pass as it streams: ENVI BIL uint16, one line at a time, the
 header rewritten every `header_every` lines and at close, so a killed run's partial pass opens
-with the lines written so far.
+with the lines written so far. Its disk work runs on a thread of its own and the hand-off
+never waits: a writer that falls too far behind the camera raises `WriterOverflowError`.
 """
 
 from __future__ import annotations
@@ -62,6 +63,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import raw_header
+
 __all__ = [
     "FINAL_STATUSES",
     "RUN_FILE",
@@ -71,6 +74,7 @@ __all__ = [
     "RunStore",
     "RunStoreError",
     "RunSummary",
+    "WriterOverflowError",
     "jsonable",
     "list_runs",
     "new_run_id",
@@ -560,6 +564,14 @@ def list_runs(root: Path) -> list[RunSummary]:
     return sorted(summaries, key=key, reverse=True)
 
 
+class WriterOverflowError(RuntimeError):
+    """An `EnviLineWriter` fell `max_behind` lines behind the lines handed to it.
+
+    The disk is slower than the camera. The message names the writer's thread, the data file
+    and how far behind it is; the writer takes no more lines.
+    """
+
+
 class EnviLineWriter:
     """Writes a raw pass (or a reference) as ENVI BIL uint16, one camera line at a time.
 
@@ -569,16 +581,24 @@ class EnviLineWriter:
     process killed mid-pass leaves a readable file holding the lines up to the last rewrite.
     BIL keeps each line contiguous on disk: a line is written as (bands, samples).
 
+    `write` hands a line to the writer's thread without waiting, so the event loop that
+    receives the lines never waits on the disk (nor do `status` and `estop`, served by the
+    same loop). A disk slower than the camera lets lines pile up in between: once
+    `max_behind` lines are waiting (at 350 kB a line, 256 lines are 90 MB), the next `write`
+    raises `WriterOverflowError` and the writer takes no more lines, a fault with its cause
+    rather than a stall of the loop.
+
     Args:
         header: The ``.hdr`` path; the data goes to the same stem with ``.bil``.
         wavelengths: Band centres, nm, one per band.
         samples: Pixels per line.
         description: The header's description.
         header_every: Lines between header rewrites (>= 1).
+        max_behind: Lines accepted but not yet on disk at which the writer overflows (>= 1).
 
     Raises:
-        ValueError: If `header` does not end in ``.hdr``, or the wavelengths are not finite
-            and increasing.
+        ValueError: If `header` does not end in ``.hdr``, the wavelengths are not finite
+            and increasing, or `header_every` or `max_behind` is below 1.
     """
 
     def __init__(
@@ -589,6 +609,7 @@ class EnviLineWriter:
         samples: int = 640,
         description: str = "raw pushbroom lines",
         header_every: int = 64,
+        max_behind: int = 256,
     ) -> None:
         if header.suffix != ".hdr":
             raise ValueError(f"{header}: an ENVI header path must end in .hdr")
@@ -599,11 +620,14 @@ class EnviLineWriter:
             raise ValueError("wavelengths must increase")
         if header_every < 1:
             raise ValueError(f"header_every must be >= 1, got {header_every}")
+        if max_behind < 1:
+            raise ValueError(f"max_behind must be >= 1, got {max_behind}")
         self.header = header
         self.data_file = header.with_suffix(".bil")
         self.samples = int(samples)
         self.bands = int(waves.size)
         self.header_every = header_every
+        self.max_behind = int(max_behind)
         self._wavelengths = waves
         self._description = description
         self._lines = 0  # written by the thread (what the header may promise)
@@ -611,9 +635,10 @@ class EnviLineWriter:
         self._file = open(self.data_file, "wb")
         self._closed = False
         self._failure: BaseException | None = None
-        # Bounded: a disk slower than the camera holds the stream back (at 350 kB a line,
-        # 256 lines are 90 MB) instead of growing without limit.
-        self._queue: queue.Queue[npt.NDArray[np.uint16] | None] = queue.Queue(maxsize=256)
+        self._overflow: str | None = None  # why the writer takes no more lines
+        # Unbounded, so that a hand-off never waits; `write` bounds it at `max_behind` lines.
+        # An item is one line (samples, bands) or a block of them (n, samples, bands).
+        self._queue: queue.SimpleQueue[npt.NDArray[np.uint16] | None] = queue.SimpleQueue()
         self._write_header()
         self._thread = threading.Thread(
             target=self._drain, name=f"envi-{self.header.stem}", daemon=True
@@ -622,8 +647,13 @@ class EnviLineWriter:
 
     @property
     def lines(self) -> int:
-        """Lines accepted so far (all of them are on disk once `close` returns)."""
+        """Lines accepted so far (on disk once `close` returns, unless the writer overflowed)."""
         return self._accepted
+
+    @property
+    def behind(self) -> int:
+        """Lines accepted and not yet on disk."""
+        return self._accepted - self._lines
 
     @property
     def closed(self) -> bool:
@@ -633,18 +663,19 @@ class EnviLineWriter:
     def write(self, counts: npt.NDArray[np.uint16]) -> None:
         """Append one line of raw counts, (samples, bands) = (640, 273) uint16.
 
-        The line is checked here and written by the writer's thread, so the caller (the
-        event loop receiving lines) does not wait on the transpose and the disk; a failed
-        write is raised by the next `write` or by `close`. The array must not be modified
-        afterwards (lines from the bus are read-only views).
+        The line is checked here and handed to the writer's thread, which transposes and
+        writes it: the caller (the event loop receiving lines) never waits on the disk. A
+        failed write is raised by the next `write` or by `close`. The array must not be
+        modified afterwards (lines from the bus are read-only views).
 
         Raises:
             ValueError: On any other shape or dtype.
             RuntimeError: After `close`.
+            WriterOverflowError: `max_behind` lines are still waiting for the disk (then and
+                for every later line: the pass lacks this line).
             OSError: A previous line's write failed.
         """
-        if self._closed:
-            raise RuntimeError(f"{self.header}: the writer is closed; open a new one")
+        self._check_open()
         if not isinstance(counts, np.ndarray):
             raise ValueError(f"a line must be a numpy array, got {type(counts).__name__}")
         if counts.shape != (self.samples, self.bands):
@@ -653,29 +684,52 @@ class EnviLineWriter:
             )
         if counts.dtype != np.uint16:
             raise ValueError(f"a line must be uint16, got {counts.dtype}")
+        self._hand_over(counts, 1)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"{self.header}: the writer is closed; open a new one")
+
+    def _hand_over(self, item: npt.NDArray[np.uint16], lines: int) -> None:
+        """Queue `lines` lines for the thread, never waiting; overflow past `max_behind`."""
         self._raise_failure()
-        self._accepted += 1
-        self._queue.put(counts)
+        if self._overflow is None and self.behind >= self.max_behind:
+            behind, written = self.behind, self._lines
+            size = behind * self.samples * self.bands * 2 / 1e6
+            self._overflow = (
+                f"line writer {self._thread.name} for {self.data_file} is {behind} lines "
+                f"({size:.0f} MB) behind, its limit: {self._accepted} lines accepted, "
+                f"{written} on disk; the disk is slower than the camera"
+            )
+        if self._overflow is not None:
+            raise WriterOverflowError(self._overflow)
+        self._accepted += lines
+        self._queue.put(item)
+
+    def _write_line(self, counts: npt.NDArray[np.uint16]) -> None:
+        """One line to the data file, as (bands, samples): the thread's disk work."""
+        # Little-endian on disk ("byte order = 0"). OpenCV's transpose of a (640, 273)
+        # uint16 line takes a fifth of the time of numpy's strided copy (31 vs 174 us).
+        if sys.byteorder == "little":
+            self._file.write(cv2.transpose(counts).data)
+        else:
+            self._file.write(np.ascontiguousarray(counts.T, dtype="<u2").data)
 
     def _drain(self) -> None:
         """The writer thread: lines from the queue to the file until the sentinel."""
         while True:
-            counts = self._queue.get()
-            if counts is None:
+            item = self._queue.get()
+            if item is None:
                 return
-            if self._failure is not None:
-                continue  # keep draining so that `write` never blocks on a dead writer
             try:
-                # Little-endian on disk ("byte order = 0"). OpenCV's transpose of a (640, 273)
-                # uint16 line takes a fifth of the time of numpy's strided copy (31 vs 174 us).
-                if sys.byteorder == "little":
-                    self._file.write(cv2.transpose(counts).data)
-                else:
-                    self._file.write(np.ascontiguousarray(counts.T, dtype="<u2").data)
-                self._lines += 1
-                if self._lines % self.header_every == 0:
-                    self._file.flush()
-                    self._write_header()
+                for counts in item if item.ndim == 3 else (item,):
+                    if self._failure is not None or self._overflow is not None:
+                        break  # a failed pass: what is left is dropped, so close is quick
+                    self._write_line(counts)
+                    self._lines += 1
+                    if self._lines % self.header_every == 0:
+                        self._file.flush()
+                        self._write_header()
             except BaseException as exc:  # handed to the caller's next write or close
                 self._failure = exc
 
@@ -686,14 +740,32 @@ class EnviLineWriter:
             )
 
     def write_block(self, block: npt.NDArray[np.uint16]) -> None:
-        """Append lines (n, samples, bands) one by one (a reference recorded at once)."""
+        """Append lines (n, samples, bands) (a reference recorded at once), as `write` does.
+
+        The block goes to the writer's thread whole (it is in memory already), so a block
+        longer than `max_behind` is taken when the writer has caught up.
+        """
+        self._check_open()
         if not isinstance(block, np.ndarray) or block.ndim != 3:
             raise ValueError("a block must be an (n, samples, bands) numpy array")
-        for line in block:
-            self.write(line)
+        if block.shape[1:] != (self.samples, self.bands):
+            raise ValueError(
+                f"a block must have shape (n, {self.samples}, {self.bands}), got {block.shape}"
+            )
+        if block.dtype != np.uint16:
+            raise ValueError(f"a block must be uint16, got {block.dtype}")
+        if len(block):
+            self._hand_over(block, len(block))
 
     def close(self) -> Path:
-        """Flush and sync the data, write the final header; returns the header path."""
+        """Flush and sync the data, write the final header; returns the header path.
+
+        Waits for the lines still queued, but for those of an overflowed writer: they are
+        dropped, and the header counts the lines on disk.
+
+        Raises:
+            OSError: A line's write failed.
+        """
         if self._closed:
             return self.header
         self._closed = True
@@ -722,18 +794,12 @@ class EnviLineWriter:
     def _write_header(self) -> None:
         import spectral.io.envi as envi
 
-        metadata = {
-            "description": self._description,
-            "samples": self.samples,
-            "lines": self._lines,
-            "bands": self.bands,
-            "header offset": 0,
-            "data type": 12,  # uint16
-            "interleave": "bil",
-            "byte order": 0,
-            "wavelength units": "Nanometers",
-            "wavelength": [f"{w:.4f}" for w in self._wavelengths],
-        }
+        metadata = raw_header(
+            lines=self._lines,
+            samples=self.samples,
+            wavelengths=self._wavelengths.tolist(),
+            description=self._description,
+        )
         # write_envi_header writes in place; a temporary file and a rename keep the header
         # whole for a reader at every moment. The temporary name matches no pass pattern.
         fd, temp = tempfile.mkstemp(

@@ -2,7 +2,7 @@
 
 Only a simulation knows which pixels show an anomaly, so the process that holds the physics
 world serves it as component ``sim``: ``rpc/tof_truth`` (the anomaly mask and object ids of
-a ToF view, as an ``.npz``), ``rpc/visible_anomaly_pixels`` (paper.md Table 1's measure),
+a ToF view, as an ``.npz``), ``rpc/visible_anomaly_pixels`` (the paper's Table 1 measure),
 ``rpc/describe`` and, where the daemon owns the cell, ``rpc/load_scenario`` (a fresh pile).
 `BusTruth` is the cycle's `TruthSource` over those keys, so the stages use ground truth the
 same way whether the cell is in the daemon or in a driver node's process.
@@ -19,9 +19,10 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field
 
-from clutterscope.detectors import CameraIntrinsics
+from clutterscope.core import CameraIntrinsics
 
 from ._bus import Bus, Request, RpcError
+from ._keys import SIM_COMPONENT
 from ._nodes import PROTOCOL_VERSION, Params, parse_params
 from ._truth import ToFTruth, TruthSource
 
@@ -31,8 +32,6 @@ if TYPE_CHECKING:
     from ._config import SimulationConfig
 
 __all__ = ["SIM_COMPONENT", "BusTruth", "serve_truth", "simulated_cell"]
-
-SIM_COMPONENT = "sim"
 
 
 def simulated_cell(sim: SimulationConfig, *, follow: CellFollower | None = None) -> SimulatedCell:

@@ -32,10 +32,11 @@ Order (`STAGES`), files and what each stage leaves the cell in:
 8. `report`: the summary into run.json's results, and ``report.html`` when
    `clutterscope.orchestrator._report` is installed.
 
-The exposure measure (paper.md Table 1) is the count of anomaly pixels in the truth source's
-mask of the ToF frame the stage captured from home: the pixels `TruthSource.tof_truth` marks,
-the same count `TruthSource.visible_anomaly_pixels` gives for the home view, without a second
-ray cast. Without a truth source every truth output and measure is skipped.
+The exposure measure (the paper's Table 1; docs/method.md, "Exposure measurement") is the
+count of anomaly pixels in the truth source's mask of the ToF frame the stage captured from
+home: the pixels `TruthSource.tof_truth` marks, the same count
+`TruthSource.visible_anomaly_pixels` gives for the home view, without a second ray cast.
+Without a truth source every truth output and measure is skipped.
 
 Every stage calls ``ctx.commanded(device)`` before commanding a device (the runner's
 stop-on-fault backstop), ``await ctx.checkpoint(where)`` at its safe points (between passes,
@@ -51,7 +52,6 @@ import json
 import logging
 import math
 import os
-import re
 import shutil
 import time
 import warnings
@@ -65,6 +65,17 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from clutterscope.core import (
+    DEFAULT_LINE_CAMERA,
+    HOME_JOINTS,
+    SCAN_FILES,
+    WHITE_TILE_CENTRE,
+    CellGeometry,
+    LineCamera,
+    PassPlan,
+    cameras_document,
+    tof_entry,
+)
 from clutterscope.detectors import save_scene
 from clutterscope.drivers import (
     Arm,
@@ -77,7 +88,6 @@ from clutterscope.drivers import (
     TofFrame,
     Ur3eKinematics,
 )
-from clutterscope.drivers.mock import HOME_JOINTS, CellGeometry
 from clutterscope.perception import (
     PerceptionError,
     RegistrationWarning,
@@ -86,15 +96,19 @@ from clutterscope.perception import (
 )
 from clutterscope.planners import Trajectory
 from clutterscope.plugins import PluginRegistry
-from clutterscope.sim import DEFAULT_LINE_INTRINSICS, LineCameraIntrinsics, PassPlan
-from clutterscope.sim._physics import WHITE_TILE_CENTRE
 
 from ._errors import UserError
 from ._offline import detect as detect_scene
 from ._offline import staged_output
 from ._plan import cell_model_for, load_trajectories, plan_detected
 from ._register import RECORD_NAME
-from ._runstore import EnviLineWriter, RunStore, jsonable, write_json_atomic
+from ._runstore import (
+    EnviLineWriter,
+    RunStore,
+    WriterOverflowError,
+    jsonable,
+    write_json_atomic,
+)
 from ._truth import PassTruthSource, TruthSource
 
 __all__ = [
@@ -142,8 +156,6 @@ _WHITE_SPARE_LINES = 4
 _PLAN_START_TOLERANCE = 1e-3
 # Largest change of the flange pose (m, and rotation matrix entries) during a sweep.
 _ARM_DRIFT = 1e-5
-# A pass's raw files in a scan folder.
-_PASS_FILE = re.compile(r"^pass_\d+\.(hdr|bil)$")
 # Shortest straight-line move worth commanding, m.
 _MIN_LINE = 1e-6
 
@@ -185,11 +197,11 @@ class CycleSettings(BaseModel):
     planner_params: dict[str, Any] = Field(default_factory=dict)
     """Keyword arguments of the planner's constructor."""
     pushes: int = Field(3, ge=0)
-    """Pushes per cycle (paper.md section 7: three)."""
+    """Pushes per cycle (the paper's section 7: three)."""
     targets: int = Field(6, ge=1)
     """Targets planned for (top-k superpixels by priority). More than `pushes`: the pushes
     run on the first safe plans in priority order, and a target whose push is unreachable,
-    blocked or unsafe gives its turn to the next one (paper.md section 7 runs three pushes
+    blocked or unsafe gives its turn to the next one (the paper's section 7 runs three pushes
     on the three most likely anomalies; here the three most likely that can be pushed)."""
     passes: int = Field(3, ge=1)
     """Pushbroom passes, side by side across the track (`pass_plans`)."""
@@ -284,7 +296,7 @@ class CycleContext:
     commanded: Callable[[object], None] = _no_commanded
     emit: Callable[[str, dict[str, Any]], None] = _no_emit
     kinematics: Ur3eKinematics = field(default_factory=Ur3eKinematics)
-    line_intrinsics: LineCameraIntrinsics = DEFAULT_LINE_INTRINSICS
+    line_intrinsics: LineCamera = DEFAULT_LINE_CAMERA
 
 
 def pass_plans(
@@ -294,13 +306,13 @@ def pass_plans(
 
     `settings.passes` passes `pass_spacing` apart across the track, centred on
     `pass_centre_x`, each from `scan_y_start` towards `scan_y_end` at `scan_speed`; pass
-    lengths vary by up to +/- 10 lines (paper.md section 4.3), drawn from `seed`. With the
+    lengths vary by up to +/- 10 lines (the paper's section 4.3), drawn from `seed`. With the
     default settings these are exactly ``default_passes(seed)``.
 
     Raises:
         ValueError: If the scan is too short for a pass of two lines.
     """
-    period = DEFAULT_LINE_INTRINSICS.line_period if line_period is None else line_period
+    period = DEFAULT_LINE_CAMERA.line_period if line_period is None else line_period
     rng = np.random.default_rng(seed + 7)
     nominal = round((settings.scan_y_start - settings.scan_y_end) / (settings.scan_speed * period))
     if nominal - 10 < 2:
@@ -329,7 +341,7 @@ def pass_plans(
 def _emit(ctx: CycleContext, name: str, payload: dict[str, Any]) -> None:
     try:
         ctx.emit(name, jsonable(payload))
-    except Exception:  # an observer never affects the cycle (ARCHITECTURE.md)
+    except Exception:  # observers never affect the cycle (docs/architecture.md, "Contracts")
         logger.exception("progress observer failed on %s", name)
 
 
@@ -437,8 +449,9 @@ async def _sweep(
     that many lines are in and the rail completes its move.
 
     Raises:
-        StageError: On a sequence gap or repeat, a line that breaks the contract, or an arm
-            that moves during the sweep.
+        StageError: On a sequence gap or repeat, a line that breaks the contract, a writer
+            that fell too far behind the camera (a slow disk), or an arm that moves during
+            the sweep.
     """
     rail, pushbroom, arm = ctx.drivers.rail, ctx.drivers.pushbroom, ctx.drivers.arm
     s = ctx.settings
@@ -457,7 +470,7 @@ async def _sweep(
         try:
             line.validate()
             writer.write(line.counts)
-        except ValueError as exc:
+        except (ValueError, WriterOverflowError) as exc:
             raise StageError(f"{what}: line seq {line.seq}: {exc}") from exc
         record.seq.append(int(line.seq))
         record.timestamps.append(float(line.timestamp))
@@ -571,7 +584,7 @@ async def prepare(ctx: CycleContext) -> dict[str, Any]:
                 f"dark reference: shape {dark.shape}, expected {s.reference_lines} lines"
             )
         async with _line_writer(
-            scan_dir / "dark.hdr", wavelengths, description="dark reference, shutter closed"
+            scan_dir / SCAN_FILES.dark, wavelengths, description="dark reference, shutter closed"
         ) as writer:
             writer.write_block(dark)
         dark_mean = float(await asyncio.to_thread(dark.mean))
@@ -579,7 +592,7 @@ async def prepare(ctx: CycleContext) -> dict[str, Any]:
         info["mean_counts"] = dark_mean
 
     with _operation(ctx, "prepare.white", lines=s.reference_lines) as info:
-        white = await _white_reference(ctx, scan_dir / "white.hdr", wavelengths)
+        white = await _white_reference(ctx, scan_dir / SCAN_FILES.white, wavelengths)
         info.update(white)
     if white["mean_counts"] - dark_mean < _WHITE_MIN_SIGNAL:
         raise StageError(
@@ -681,20 +694,17 @@ async def _tof_into(
             frame.validate()
         except ValueError as exc:
             raise StageError(f"ToF frame: {exc}") from exc
-        _write_rgb(folder / "tof_rgb.png", frame.rgb)
+        _write_rgb(folder / SCAN_FILES.tof_rgb, frame.rgb)
         depth = np.where(np.isfinite(frame.depth), frame.depth, 0.0).astype(np.float32)
-        _save_npy(folder / "tof_depth.npy", depth)
-        tof: dict[str, Any] = {
-            "intrinsics": frame.intrinsics.to_dict(),
-            "world_T_camera": np.asarray(frame.world_T_camera).tolist(),
-        }
+        _save_npy(folder / SCAN_FILES.tof_depth, depth)
+        tof = tof_entry(frame.intrinsics, frame.world_T_camera)
         info["no_return_fraction"] = float(np.mean(depth <= 0))
         if ctx.truth is not None:
             truth = await ctx.truth.tof_truth(frame.world_T_camera, frame.intrinsics)
-            truth_dir = folder / "truth"
+            truth_dir = folder / SCAN_FILES.truth
             truth_dir.mkdir(exist_ok=True)
-            _write_mask(truth_dir / "tof_anomaly_mask.png", truth.anomaly_mask)
-            _save_npy(truth_dir / "tof_object_ids.npy", truth.object_ids)
+            _write_mask(truth_dir / SCAN_FILES.tof_anomaly_mask, truth.anomaly_mask)
+            _save_npy(truth_dir / SCAN_FILES.tof_object_ids, truth.object_ids)
             described = await ctx.truth.describe()
             tof["visible_anomaly_pixels"] = truth.anomaly_pixels
             tof["scenario"] = described.get("scenario")
@@ -705,7 +715,7 @@ async def _tof_into(
 
 async def _scan_into(ctx: CycleContext, folder: Path, *, stage: str) -> dict[str, Any]:
     d, s = ctx.drivers, ctx.settings
-    for reference in ("dark.hdr", "white.hdr"):
+    for reference in (SCAN_FILES.dark, SCAN_FILES.white):
         if not (folder / reference).is_file():
             raise StageError(f"{folder / reference}: no reference; run the prepare stage first")
     _clear_scan(folder)
@@ -715,16 +725,14 @@ async def _scan_into(ctx: CycleContext, folder: Path, *, stage: str) -> dict[str
     if scenario is not None and ctx.run.record.get("scenario") is None:
         ctx.run.set_scenario(str(scenario), int(seed or 0))
 
-    cameras: dict[str, Any] = {
-        "tof": tof,
-        "pushbroom": {
-            "intrinsics": dataclasses.asdict(ctx.line_intrinsics),
-            "wavelength_nm": d.pushbroom.wavelengths.tolist(),
-            "poses": "measured",
-            "passes": [],
-        },
-        "warm_fraction": d.lamp.state.warm_fraction,
-    }
+    cameras = cameras_document(
+        tof,
+        line_camera=ctx.line_intrinsics,
+        wavelengths=d.pushbroom.wavelengths,
+        poses="measured",
+        passes=[],
+    )
+    cameras["warm_fraction"] = d.lamp.state.warm_fraction
     if scenario is not None:
         cameras.update(scenario=scenario, seed=seed, visible_anomaly_pixels=visible)
     want_uv = s.registration_truth and isinstance(ctx.truth, PassTruthSource)
@@ -744,16 +752,15 @@ async def _scan_into(ctx: CycleContext, folder: Path, *, stage: str) -> dict[str
                     meta["world_T_camera"], ctx.line_intrinsics, frame.world_T_camera,
                     frame.intrinsics,
                 )  # fmt: skip
-                await asyncio.to_thread(_save_npy, folder / "truth" / f"pass_{k}_tof_uv.npy", uv)
-                uv_files.append(
-                    {"pass": k, "raw": f"pass_{k}.hdr", "tof_uv": f"pass_{k}_tof_uv.npy"}
-                )
+                uv_file = folder / SCAN_FILES.truth / SCAN_FILES.pass_truth(k, "tof_uv")
+                await asyncio.to_thread(_save_npy, uv_file, uv)
+                uv_files.append(SCAN_FILES.truth_index_entry(k, ("tof_uv",)))
             cameras["pushbroom"]["passes"].append(meta)
             # Rewritten after every pass: a killed run's folder describes the passes it holds.
-            cameras_file = folder / "cameras.json"
+            cameras_file = folder / SCAN_FILES.cameras
             await asyncio.to_thread(write_json_atomic, cameras_file, cameras, indent=None)
     if want_uv:
-        write_json_atomic(folder / "truth" / "index.json", {"passes": uv_files})
+        write_json_atomic(folder / SCAN_FILES.truth / SCAN_FILES.truth_index, {"passes": uv_files})
     with _operation(ctx, f"{stage}.home"):
         await _go_home(ctx)
     return jsonable(  # type: ignore[no-any-return]
@@ -771,9 +778,9 @@ async def _scan_into(ctx: CycleContext, folder: Path, *, stage: str) -> dict[str
 def _clear_scan(folder: Path) -> None:
     """Remove what an earlier attempt at this scan left (its references stay)."""
     for path in folder.iterdir():
-        if path.name == "truth" and path.is_dir():
+        if path.name == SCAN_FILES.truth and path.is_dir():
             shutil.rmtree(path)
-        elif path.name == "cameras.json" or _PASS_FILE.match(path.name):
+        elif path.name == SCAN_FILES.cameras or SCAN_FILES.is_pass_file(path.name):
             path.unlink()
 
 
@@ -786,7 +793,9 @@ async def _one_pass(
     await _move_arm(ctx, q)
     await _move_rail(ctx, pose.rail_start)
     async with _line_writer(
-        folder / f"pass_{k}.hdr", d.pushbroom.wavelengths, description=f"raw pass {k} ({stage})"
+        folder / SCAN_FILES.pass_header(k),
+        d.pushbroom.wavelengths,
+        description=f"raw pass {k} ({stage})",
     ) as writer:
         record = await _sweep(
             ctx, writer, rail_end=pose.rail_end, speed=plan.speed, what=f"{stage} pass {k}"
@@ -856,7 +865,7 @@ def _register_scan_folder(scan_dir: Path, out_dir: Path, mode: str) -> dict[str,
     except PerceptionError as exc:
         raise UserError(str(exc)) from exc
     truth = registered.truth
-    mask_path = scan_dir / "truth" / "tof_anomaly_mask.png"
+    mask_path = scan_dir / SCAN_FILES.truth / SCAN_FILES.tof_anomaly_mask
     if truth is None and mask_path.is_file():
         image = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
         if image is None:
@@ -1129,9 +1138,9 @@ async def rescan(ctx: CycleContext) -> dict[str, Any]:
     s = ctx.settings
     folder = ctx.run.subdir("rescan")
     if s.rescan == "full":
-        for reference in ("dark", "white"):
+        for reference in (SCAN_FILES.dark, SCAN_FILES.white):
             for suffix in (".hdr", ".bil"):
-                source = ctx.run.path / "scan" / f"{reference}{suffix}"
+                source = (ctx.run.path / "scan" / reference).with_suffix(suffix)
                 if not source.is_file():
                     raise StageError(f"{source}: no reference; run the prepare stage first")
                 _link_or_copy(source, folder / source.name)
@@ -1142,7 +1151,9 @@ async def rescan(ctx: CycleContext) -> dict[str, Any]:
         after = tof.pop("visible_anomaly_pixels", None)
         tof.pop("scenario", None)
         tof.pop("seed", None)
-        write_json_atomic(folder / "cameras.json", {"tof": tof, "visible_anomaly_pixels": after})
+        write_json_atomic(
+            folder / SCAN_FILES.cameras, {"tof": tof, "visible_anomaly_pixels": after}
+        )
         summary = {"folder": folder.name, "passes": 0, "visible_anomaly_pixels": after}
     summary["mode"] = s.rescan
     before = ctx.run.results.get("exposed_before_px")

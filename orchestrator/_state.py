@@ -40,7 +40,7 @@ logger = logging.getLogger("clutterscope.orchestrator.transitions")
 
 
 class CycleState(enum.StrEnum):
-    """The states of the cycle state machine (ARCHITECTURE.md)."""
+    """The states of the cycle state machine (docs/architecture.md, "The cycle state machine")."""
 
     IDLE = "IDLE"
     PREPARING = "PREPARING"

@@ -2,7 +2,8 @@
 
 The cycle's stages ask a `TruthSource` for what only a simulation knows: the anomaly mask and
 object ids of a ToF view (written to the scan's ``truth/``, scored against by detect) and the
-exposure measure of paper.md Table 1 (visible anomaly pixels, before and after the pushes).
+exposure measure of the paper's Table 1 (visible anomaly pixels, before and after the
+pushes; docs/method.md, "Exposure measurement").
 `SimulatedTruth` answers from a `SimulatedCell`'s physics world; the lead's bus-backed source
 answers over Zenoh. A real cell has no truth source and the stages skip every truth output.
 
@@ -19,11 +20,10 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from clutterscope.detectors import CameraIntrinsics
+from clutterscope.core import CameraIntrinsics, LineCamera
 
 if TYPE_CHECKING:
     from clutterscope.drivers.mock import SimulatedCell
-    from clutterscope.sim import LineCameraIntrinsics
 
 __all__ = ["PassTruthSource", "SimulatedTruth", "ToFTruth", "TruthSource"]
 
@@ -48,7 +48,7 @@ class ToFTruth:
 
     @property
     def anomaly_pixels(self) -> int:
-        """How many pixels show an anomaly (the exposure measure of paper.md Table 1)."""
+        """How many pixels show an anomaly (the exposure measure of the paper's Table 1)."""
         return int(np.count_nonzero(self.anomaly_mask))
 
 
@@ -80,7 +80,7 @@ class PassTruthSource(TruthSource, Protocol):
     async def pass_tof_uv(
         self,
         line_poses: npt.ArrayLike,
-        line_intrinsics: LineCameraIntrinsics,
+        line_intrinsics: LineCamera,
         world_T_tof: npt.ArrayLike,
         tof_intrinsics: CameraIntrinsics,
     ) -> npt.NDArray[np.float32]:
@@ -140,7 +140,7 @@ class SimulatedTruth:
     async def pass_tof_uv(
         self,
         line_poses: npt.ArrayLike,
-        line_intrinsics: LineCameraIntrinsics,
+        line_intrinsics: LineCamera,
         world_T_tof: npt.ArrayLike,
         tof_intrinsics: CameraIntrinsics,
     ) -> npt.NDArray[np.float32]:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from clutterscope.detectors import CameraIntrinsics
+from clutterscope.core import CameraIntrinsics
 from clutterscope.drivers import PushbroomLine, TofFrame
 
 __all__ = ["LineFrame", "WireError", "decode_frame", "decode_line", "encode_frame", "encode_line"]

@@ -19,7 +19,6 @@ import sys
 import time
 import webbrowser
 from collections.abc import Awaitable, Callable, Coroutine
-from contextlib import AsyncExitStack
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -221,8 +220,8 @@ async def _until_signalled(serve: Callable[[asyncio.Event], Awaitable[None]]) ->
 
 
 def _cmd_daemon(args: argparse.Namespace) -> int:
-    from ._bus import tune_allocator
     from ._daemon import Daemon
+    from ._memory import tune_allocator
 
     tune_allocator()
     config = _load_daemon_config(args.config, args.set)
@@ -237,9 +236,9 @@ def _cmd_daemon(args: argparse.Namespace) -> int:
 
 
 def _cmd_driver_serve(args: argparse.Namespace) -> int:
-    from ._bus import tune_allocator
     from ._config import load_config
     from ._driver_serve import serve_driver
+    from ._memory import tune_allocator
 
     tune_allocator()
     config = load_config(args.config)
@@ -515,10 +514,10 @@ def _cmd_runs_show(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     """The main job: a daemon on the embedded simulated cell, one cycle through its client."""
-    from ._bus import tune_allocator
     from ._client import DaemonClient
     from ._config import ZenohSettings, default_config, zenoh_config
-    from ._daemon import Daemon
+    from ._daemon import serving_daemon
+    from ._memory import tune_allocator
 
     tune_allocator()
     port = _free_port()
@@ -532,21 +531,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     show = not args.json and sys.stderr.isatty()
 
     async def main() -> dict[str, Any]:
-        daemon = Daemon(config)
-        stop = asyncio.Event()
-        async with AsyncExitStack() as stack:
-            serving = asyncio.create_task(daemon.serve(stop))
-
-            async def shut_down() -> None:
-                stop.set()
-                await serving
-
-            stack.push_async_callback(shut_down)
-            ready = asyncio.create_task(daemon.ready.wait())
-            await asyncio.wait({ready, serving}, return_when=asyncio.FIRST_COMPLETED)
-            if serving.done():
-                ready.cancel()
-                serving.result()  # raises the start-up failure
+        async with serving_daemon(config):
             client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
             client = DaemonClient(zenoh_config(client_settings), config.cell, timeout=30.0)
             async with client:
@@ -584,8 +569,8 @@ def evaluate_scenarios_command(args: argparse.Namespace) -> int:
 
     from clutterscope.sim import list_scenarios
 
-    from ._bus import tune_allocator
     from ._evaluate import evaluate_scenarios, summarise
+    from ._memory import tune_allocator
     from ._offline import parse_params
 
     known = [name for name, _ in list_scenarios()]

@@ -1,4 +1,4 @@
-"""Zenoh configurations for tests: loopback only, multicast scouting off (ZENOH.md)."""
+"""Zenoh configurations for tests: loopback only, multicast scouting off, endpoints explicit."""
 
 from __future__ import annotations
 

@@ -105,10 +105,45 @@ async def test_malformed_requests_get_error_replies_and_the_queryable_keeps_serv
     assert await client.request("thing", "echo") == {"ok": True}
 
 
+async def test_requests_run_at_once_and_closing_ends_those_in_progress(two_buses):
+    server, client = two_buses
+    started, ended = asyncio.Event(), asyncio.Event()
+    running = 0
+
+    async def hang(request: Request) -> dict:
+        nonlocal running
+        running += 1
+        if running == 2:
+            started.set()
+        try:
+            await asyncio.sleep(3600)
+        finally:
+            running -= 1
+            if running == 0:
+                ended.set()
+        return {}
+
+    served = server.serve("thing", {"hang": hang})
+    await asyncio.sleep(0.2)
+    calls = [asyncio.create_task(client.request("thing", "hang", timeout=30)) for _ in range(2)]
+    await started.wait()  # both handlers run at once
+    assert len(served.handlers) == 2
+    await served.aclose()
+    assert ended.is_set() and len(served.handlers) == 0  # nothing left running
+    for call in calls:
+        with pytest.raises(RemoteError) as cancelled:
+            await call
+        assert cancelled.value.code == "cancelled"
+
+
 @pytest.fixture
 async def cell_on_bus(two_buses) -> AsyncIterator[tuple[SimulatedCell, Bus]]:
     server, client = two_buses
     async with SimulatedCell("lemons-bags", seed=0, time_scale=0) as cell:
+        # As the daemon does on a virtual clock: a rail move and the stream that records it
+        # are two requests, and without the hold the whole sweep can pass in virtual time
+        # while the stream's request is still on the wire.
+        client.hold_time_during_requests(cell.clock)
         nodes = [
             DriverNode(server, device.kind, device, backend="mock", enter=False)
             for device in (cell.lamp, cell.rail, cell.pushbroom, cell.tof, cell.arm)

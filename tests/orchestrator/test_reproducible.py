@@ -19,7 +19,7 @@ from buses import free_port
 
 from clutterscope.orchestrator._client import DaemonClient
 from clutterscope.orchestrator._config import ZenohSettings, default_config, zenoh_config
-from clutterscope.orchestrator._daemon import Daemon
+from clutterscope.orchestrator._daemon import serving_daemon
 
 pytestmark = pytest.mark.slow
 
@@ -38,20 +38,12 @@ async def daemon_and_client(runs: Path) -> AsyncIterator[DaemonClient]:
     port = free_port()
     config = default_config().with_overrides([f"run_store.path={runs}"])
     config = config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
-    daemon = Daemon(config)
-    stop = asyncio.Event()
-    serving = asyncio.create_task(daemon.serve(stop))
-    ready = asyncio.create_task(daemon.ready.wait())
-    await asyncio.wait({ready, serving}, return_when=asyncio.FIRST_COMPLETED)
-    if serving.done():
-        serving.result()
     client_config = zenoh_config(ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
-    try:
-        async with DaemonClient(client_config, config.cell, timeout=60.0) as client:
-            yield client
-    finally:
-        stop.set()
-        await serving
+    async with (
+        serving_daemon(config),
+        DaemonClient(client_config, config.cell, timeout=60.0) as client,
+    ):
+        yield client
 
 
 async def run_cycle(

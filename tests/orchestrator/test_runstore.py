@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 import enum
 import json
 import re
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,7 @@ from clutterscope.orchestrator._runstore import (
     EnviLineWriter,
     RunStore,
     RunStoreError,
+    WriterOverflowError,
     jsonable,
     list_runs,
     new_run_id,
@@ -272,6 +275,8 @@ def test_envi_writer_leaves_a_partial_pass_readable_with_the_lines_so_far(tmp_pa
     try:
         for k in range(40):
             writer.write(line(k))
+        while writer.behind:  # the writer's thread has them on disk, and rewrote the header
+            time.sleep(0.001)
         # Killed here: the header promises the 32 lines of the last rewrite, the data has 40.
         image = envi.open(str(header))
         assert (image.nrows, image.ncols, image.nbands) == (32, 640, 273)
@@ -327,3 +332,68 @@ def test_envi_writer_refuses_bad_arguments(tmp_path):
         EnviLineWriter(tmp_path / "pass_0.bil", WAVELENGTHS)
     with pytest.raises(ValueError, match="increase"):
         EnviLineWriter(tmp_path / "pass_0.hdr", WAVELENGTHS[::-1])
+
+
+async def test_a_slow_disk_never_stalls_the_loop_and_a_writer_too_far_behind_says_so(
+    tmp_path, monkeypatch
+):
+    # The disk takes nothing until the writer has given up: every line meanwhile waits in the
+    # writer, and no hand-off may wait for the disk (the loop also answers status and estop).
+    gave_up, stalled = threading.Event(), threading.Event()
+    write_line = EnviLineWriter._write_line
+
+    def stuck_disk(self, counts):
+        if not gave_up.wait(60):  # a safety valve only: a hand-off that waited trips it
+            stalled.set()
+        write_line(self, counts)
+
+    monkeypatch.setattr(EnviLineWriter, "_write_line", stuck_disk)
+    header = tmp_path / "pass_0.hdr"
+    writer = EnviLineWriter(header, WAVELENGTHS, max_behind=8)
+    lines = [line(k) for k in range(10)]
+    answered = 0
+
+    async def status() -> None:  # what else the loop serves meanwhile
+        nonlocal answered
+        while True:
+            answered += 1
+            await asyncio.sleep(0)
+
+    server = asyncio.create_task(status())
+    try:
+        for k in range(8):
+            before = answered
+            writer.write(lines[k])
+            await asyncio.sleep(0)
+            assert answered > before
+        assert (writer.lines, writer.behind) == (8, 8)  # all taken, none on disk
+        with pytest.raises(WriterOverflowError) as overflow:
+            writer.write(lines[8])
+        with pytest.raises(WriterOverflowError):  # and it takes no more
+            writer.write(lines[9])
+    finally:
+        gave_up.set()
+        server.cancel()
+        await asyncio.gather(server, return_exceptions=True)
+    assert not stalled.is_set()
+    message = str(overflow.value)
+    assert "line writer envi-pass_0" in message and str(tmp_path / "pass_0.bil") in message
+    assert "8 lines (3 MB) behind" in message and "8 lines accepted, 0 on disk" in message
+    assert "the disk is slower than the camera" in message
+    # Closing does not wait for the lines still queued: a line already on its way to the disk
+    # lands, the rest are dropped, and the header counts what is on disk.
+    assert await asyncio.to_thread(writer.close) == header
+    on_disk = writer.lines - writer.behind
+    assert on_disk <= 1 and envi.open(str(header)).nrows == on_disk
+
+
+def test_a_block_goes_to_the_writer_whole_and_is_checked_as_a_line_is(tmp_path):
+    header = tmp_path / "dark.hdr"
+    with EnviLineWriter(header, WAVELENGTHS, max_behind=2) as writer:
+        with pytest.raises(ValueError, match=r"shape \(n, 640, 273\)"):
+            writer.write_block(np.zeros((3, 273, 640), np.uint16))
+        with pytest.raises(ValueError, match="uint16"):
+            writer.write_block(np.zeros((3, 640, 273), np.float32))
+        writer.write_block(np.stack([line(k) for k in range(5)]))  # longer than max_behind
+    assert writer.lines == 5
+    np.testing.assert_array_equal(np.asarray(envi.open(str(header)).load())[4], line(4))

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
 import sys
+import threading
 from contextlib import aclosing
 from pathlib import Path
 
@@ -15,9 +17,16 @@ import pytest
 from clutterscope.detectors import Scene, load_scene, save_scene
 from clutterscope.drivers import DriverCommandError, FaultConfig
 from clutterscope.drivers.mock import SimulatedCell
+from clutterscope.orchestrator import _stages
 from clutterscope.orchestrator._offline import detect as detect_scene
 from clutterscope.orchestrator._plan import cell_model_for, load_trajectories
-from clutterscope.orchestrator._runstore import RUN_FILE, RunStore, list_runs
+from clutterscope.orchestrator._runstore import (
+    RUN_FILE,
+    EnviLineWriter,
+    RunStore,
+    WriterOverflowError,
+    list_runs,
+)
 from clutterscope.orchestrator._stages import (
     STAGE_FUNCTIONS,
     STAGES,
@@ -276,6 +285,42 @@ async def test_a_gap_or_repeat_in_the_line_stream_fails_the_scan_and_stops_the_r
     assert scan["status"] == "failed" and f"sequence {kind}" in scan["cause"]
     # The lines before the fault are on disk; the header is whole.
     assert open_envi(run.path / "scan" / "pass_0.hdr").samples == 640
+
+
+@pytest.mark.slow
+async def test_a_disk_slower_than_the_camera_fails_the_scan_with_its_cause(tmp_path, monkeypatch):
+    async with SimulatedCell("blocks", 0, lamp_time_constant=LAMP_TAU) as cell:
+        run = RunStore.create(tmp_path, label="slow-disk", config={})
+        ctx = context(cell, run, CycleSettings(**SMALL))
+        await run_stage(ctx, "prepare")
+        ctx.truth = None  # not needed here, and the ToF truth costs a full ray cast
+        # The pass's writer takes 8 lines at most ahead of the disk, and the disk takes none
+        # until the writer has given up.
+        gave_up = threading.Event()
+        write, write_line = EnviLineWriter.write, EnviLineWriter._write_line
+
+        def watched(self, counts):
+            try:
+                write(self, counts)
+            except WriterOverflowError:
+                gave_up.set()
+                raise
+
+        def stuck_disk(self, counts):
+            gave_up.wait(60)
+            write_line(self, counts)
+
+        monkeypatch.setattr(EnviLineWriter, "write", watched)
+        monkeypatch.setattr(EnviLineWriter, "_write_line", stuck_disk)
+        monkeypatch.setattr(
+            _stages, "EnviLineWriter", functools.partial(EnviLineWriter, max_behind=8)
+        )
+        cause = r"scan pass 0: line seq \d+: line writer envi-pass_0 for .*pass_0\.bil is 8 lines"
+        with pytest.raises(StageError, match=cause):
+            await run_stage(ctx, "scan")
+        assert not cell.rail.moving
+    scan = record_of(run)["stages"]["scan"]
+    assert scan["status"] == "failed" and "the disk is slower than the camera" in scan["cause"]
 
 
 async def test_scan_before_prepare_is_refused_before_anything_moves(tmp_path):

@@ -1,0 +1,52 @@
+"""The client commands import only what they use: none of the stages' heavy libraries.
+
+`cycle status` on a machine with no daemon must answer in about a second, and it cannot if
+it imports torch, pybullet or OpenCV on the way. Each command runs in a fresh interpreter,
+which then lists the modules it imported.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from buses import free_port
+
+HEAVY = ("torch", "pybullet", "pinocchio", "sklearn", "skimage", "cv2", "prosail", "spectral")
+
+RUN = """
+import json, sys
+from clutterscope.orchestrator.cli import main
+code = main(sys.argv[1:])
+print(json.dumps({"code": code, "modules": sorted(sys.modules)}))
+"""
+
+
+def imported_by(*args: str) -> tuple[int, set[str]]:
+    done = subprocess.run(
+        [sys.executable, "-c", RUN, *args], capture_output=True, text=True, timeout=120
+    )
+    last = done.stdout.strip().splitlines()[-1]
+    result = json.loads(last)
+    return result["code"], {name.split(".")[0] for name in result["modules"]}
+
+
+@pytest.mark.parametrize(
+    "command",
+    [("cycle", "status"), ("drivers",), ("runs", "list"), ("cycle", "pause")],
+    ids=lambda c: " ".join(c),
+)
+def test_a_client_command_imports_no_heavy_library(command):
+    code, modules = imported_by(*command, "--connect", f"tcp/127.0.0.1:{free_port()}")
+    assert code == 2  # no daemon answers
+    assert not modules & set(HEAVY), sorted(modules & set(HEAVY))
+
+
+def test_config_validate_imports_no_heavy_library():
+    deploy = Path(__file__).resolve().parents[2] / "deploy" / "clutterscope.yaml"
+    code, modules = imported_by("config", "validate", str(deploy))
+    assert code == 0
+    assert not modules & set(HEAVY), sorted(modules & set(HEAVY))
