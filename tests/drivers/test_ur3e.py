@@ -70,7 +70,7 @@ def test_ik_from_the_home_pose_solves_random_reachable_poses(monkeypatch, analyt
         else:
             assert result.status is IkStatus.NOT_CONVERGED
     # Closed-form seeds solve every pose; a local search from one far seed misses some
-    # (HARDWARE.md: about a quarter), and says so instead of returning an approximation.
+    # (about a quarter of far seeds, measured), and says so instead of returning an approximation.
     assert solved == 100 if analytic else solved >= 70
 
 
