@@ -47,7 +47,13 @@ cycle:
   passes: 3                       # pushbroom passes per scan
   registration: geometric         # geometric | homography
   rescan: full                    # full | tof
-  reference_lines: 100            # lines per dark / white reference
+  reference_lines: 100            # lines per dark / white reference (at least 2)
+  # Every setting of a cycle may be set here, and `cycle start --set KEY=VALUE` overrides any
+  # of them for one cycle (the same model, CycleSettings in orchestrator/_settings.py), e.g.:
+  # scan_y_start: 0.14            # world y of a pass's first line, m; passes sweep towards -y
+  # scan_y_end: -0.14             # below scan_y_start
+  # scan_speed: 0.01              # rail speed during a pass, m/s
+  # move_timeout: 60.0            # bound of every positioning move, capture and reference, s
 
 # Safety envelope every plan is checked against, m.
 safety:

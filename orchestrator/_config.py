@@ -7,6 +7,11 @@ simulated cell; `DaemonConfig.with_overrides(["cycle.pushes=1"])` applies the CL
 Every model rejects unknown keys, and every problem is reported as one line naming its place,
 such as ``deploy/cell.yaml: drivers.lamp.backnd: unknown key``.
 
+The ``cycle:`` section is `CycleSettings` (`clutterscope.orchestrator._settings`), the same
+model every ``cycle start`` validates its settings with, merged over that section: every
+setting of a cycle can be set in the file, and a file this module accepts is one a start
+accepts.
+
 Driver nodes (``clutterscope driver serve KIND --config FILE``) read the same file as the
 daemon: `load_driver_node_config(path, kind)` takes the kind's `drivers` entry, which must say
 ``node: remote``, and the `node_zenoh` settings (the node's own user and endpoints) into a
@@ -31,7 +36,6 @@ import yaml
 import zenoh
 from pydantic import (
     BaseModel,
-    ConfigDict,
     Field,
     SecretStr,
     ValidationError,
@@ -41,11 +45,13 @@ from pydantic import (
 )
 
 from ._errors import UserError
+from ._settings import PLUGIN_NAME, CycleSettings, problems
+from ._settings import StrictModel as _Model
 
 __all__ = [
     "DRIVER_KINDS",
     "ZENOH_PATH_KEYS",
-    "CycleConfig",
+    "CycleSettings",
     "DaemonConfig",
     "DriverEntry",
     "DriverKind",
@@ -75,8 +81,6 @@ _M = TypeVar("_M", bound=BaseModel)
 # The cell name is one chunk of every bus key, so it keeps to characters that are never
 # special in a Zenoh key expression.
 _CELL = r"^[a-z0-9_-]+$"
-# Plugin and scenario names as the plugin registry spells them.
-_NAME = r"^[a-z0-9][a-z0-9._-]*$"
 _ENV_NAME = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
 # Paths inside a Zenoh JSON5 file that name files; relative ones are resolved against the
@@ -89,20 +93,6 @@ ZENOH_PATH_KEYS: tuple[str, ...] = (
     "transport/link/tls/connect_certificate",
     "transport/link/tls/connect_private_key",
 )
-
-
-class _Model(BaseModel):
-    """Base of every configuration model: strict about keys, immutable, finite numbers."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        frozen=True,
-        allow_inf_nan=False,
-        use_attribute_docstrings=True,
-        # YAML reads `cell: 2024` as a number; a name field takes it as the text it looks like.
-        coerce_numbers_to_str=True,
-        validate_default=True,
-    )
 
 
 def _check_endpoint(endpoint: str) -> str:
@@ -213,7 +203,7 @@ class ZenohSettings(_Model):
 class DriverEntry(_Model):
     """Which backend drives one device, and where it runs."""
 
-    backend: str = Field(pattern=_NAME)
+    backend: str = Field(pattern=PLUGIN_NAME)
     """The driver plugin's name for this kind, e.g. "mock" (`clutterscope plugins` lists them)."""
     node: Literal["embedded", "remote"] = "embedded"
     """embedded: in the daemon's process; remote: its own process, found over Zenoh."""
@@ -250,7 +240,7 @@ class DriversConfig(_Model):
 class SimulationConfig(_Model):
     """The simulated cell behind the mock backends."""
 
-    scenario: str = Field(default="lemons-bags", pattern=_NAME)
+    scenario: str = Field(default="lemons-bags", pattern=PLUGIN_NAME)
     """A `clutterscope sim scenarios` name; checked when the simulated cell is built."""
     seed: int = Field(default=0, ge=0)
     """Seed of the pile and of the sensor noise."""
@@ -258,32 +248,6 @@ class SimulationConfig(_Model):
     """Simulated seconds per wall second; 0 runs as fast as possible."""
     lamp_time_constant: float | None = Field(default=None, gt=0.0)
     """The QTH lamp's warm-up time constant, s; None keeps the simulation's (300 s)."""
-
-
-class CycleConfig(_Model):
-    """What one cycle does: detector, planner and the stages' counts."""
-
-    detector: str = Field(default="kmeans-ae", pattern=_NAME)
-    """Detector plugin name (`clutterscope plugins`)."""
-    detector_params: dict[str, Any] = Field(default_factory=dict)
-    """Keyword arguments of the detector's constructor."""
-    planner: str = Field(default="radial-push", pattern=_NAME)
-    """Planner plugin name (`clutterscope plugins`)."""
-    planner_params: dict[str, Any] = Field(default_factory=dict)
-    """Keyword arguments of the planner's constructor."""
-    pushes: int = Field(default=3, ge=0)
-    """Pushes per cycle; 0 scans, detects and plans without touching the pile."""
-    targets: int = Field(default=6, ge=1)
-    """Top-k superpixel targets planned for; the pushes run on the first safe plans in
-    priority order, so targets beyond `pushes` stand in for ones with no safe push."""
-    passes: int = Field(default=3, ge=1)
-    """Pushbroom passes per scan, mosaicked from the centre out."""
-    registration: Literal["geometric", "homography"] = "geometric"
-    """geometric: from the known poses; homography: SIFT + RANSAC between passes."""
-    rescan: Literal["full", "tof"] = "full"
-    """After the pushes: a full hyperspectral rescan, or a ToF frame only."""
-    reference_lines: int = Field(default=100, ge=1)
-    """Lines averaged into each dark and white reference."""
 
 
 class SafetyConfig(_Model):
@@ -339,8 +303,8 @@ class DaemonConfig(_Model):
     """One entry per device kind."""
     simulation: SimulationConfig = Field(default_factory=SimulationConfig)
     """The simulated cell of the mock backends."""
-    cycle: CycleConfig = Field(default_factory=CycleConfig)
-    """The stages' settings."""
+    cycle: CycleSettings = Field(default_factory=CycleSettings)
+    """What each cycle runs with; a start's settings are merged over it (`merged_settings`)."""
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     """Safety envelope distances, m."""
     run_store: RunStoreConfig = Field(default_factory=RunStoreConfig)
@@ -490,38 +454,11 @@ def _yaml_problem(exc: yaml.YAMLError) -> str:
     return str(exc)
 
 
-def _location(loc: tuple[int | str, ...]) -> str:
-    text = ""
-    for part in loc:
-        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
-    return text
-
-
-def _problems(exc: ValidationError) -> list[str]:
-    """One ``place: problem`` line per validation error."""
-    lines = []
-    for error in exc.errors(include_url=False):
-        place = _location(error["loc"])
-        kind = error["type"]
-        if kind == "extra_forbidden":
-            problem = "unknown key"
-        elif kind == "missing":
-            problem = "missing (required)"
-        else:
-            problem = error["msg"].removeprefix("Value error, ")
-            secret = bool(error["loc"]) and error["loc"][-1] == "password"
-            if error["loc"] and not secret and not isinstance(error["input"], dict | list):
-                problem += f" (got {error['input']!r})"
-        # A whole-file rule (pydantic's empty location) names its keys in its own message.
-        lines.append(f"{place}: {problem}" if error["loc"] else problem)
-    return lines
-
-
 def _validate(model: type[_M], data: Any, source: str, base_dir: Path | None = None) -> _M:
     try:
         return model.model_validate(data, context={"base_dir": base_dir})
     except ValidationError as exc:
-        raise UserError("\n".join(f"{source}: {line}" for line in _problems(exc))) from None
+        raise UserError("\n".join(f"{source}: {line}" for line in problems(exc))) from None
 
 
 def load_config(path: str | os.PathLike[str]) -> DaemonConfig:

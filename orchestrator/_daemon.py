@@ -42,8 +42,9 @@ from ._memory import release_free_memory
 from ._nodes import PROTOCOL_VERSION, DriverNode, Params, parse_params
 from ._proxies import PROXIES, DriverProxy
 from ._runstore import RunStore, RunStoreError, list_runs
+from ._settings import SettingsError, merged_settings
 from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
-from ._stages import CellDrivers, CycleContext, CycleSettings
+from ._stages import CellDrivers, CycleContext
 from ._truth import SimulatedTruth
 
 __all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
@@ -362,11 +363,12 @@ class Daemon:
                 state=self.runner.state.value,
             )
         try:
-            settings = CycleSettings.model_validate(
-                {**self.config.cycle.model_dump(), **params.settings}
-            )
-        except ValueError as exc:
-            raise RpcError("bad_request", f"settings: {exc}") from None
+            # The configuration's cycle section is this model too: what `config validate`
+            # accepts, a start without settings accepts, and problems read the same.
+            settings = merged_settings(self.config.cycle, params.settings)
+        except SettingsError as exc:
+            message = "\n".join(f"settings: {line}" for line in exc.problems)
+            raise RpcError("bad_request", message) from None
         for name, lookup in (
             (settings.detector, self.registry.detector),
             (settings.planner, self.registry.planner),

@@ -59,17 +59,15 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from contextlib import aclosing, asynccontextmanager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from clutterscope.core import (
     DEFAULT_LINE_CAMERA,
     HOME_JOINTS,
     SCAN_FILES,
-    WHITE_TILE_CENTRE,
     CellGeometry,
     LineCamera,
     PassPlan,
@@ -109,6 +107,7 @@ from ._runstore import (
     jsonable,
     write_json_atomic,
 )
+from ._settings import CycleSettings
 from ._truth import PassTruthSource, TruthSource
 
 __all__ = [
@@ -177,80 +176,6 @@ class CellDrivers:
     def items(self) -> list[tuple[str, object]]:
         """``(kind, device)`` pairs in connect order."""
         return [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)]
-
-
-class CycleSettings(BaseModel):
-    """What one cycle does: detector, planner, scan geometry and speeds, limits (SI units).
-
-    The daemon's configuration embeds this model; defaults are the paper's cycle on the
-    simulated cell.
-    """
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    detector: str = "kmeans-ae"
-    """Detector plugin name."""
-    detector_params: dict[str, Any] = Field(default_factory=dict)
-    """Keyword arguments of the detector's constructor."""
-    planner: str = "radial-push"
-    """Planner plugin name."""
-    planner_params: dict[str, Any] = Field(default_factory=dict)
-    """Keyword arguments of the planner's constructor."""
-    pushes: int = Field(3, ge=0)
-    """Pushes per cycle (the paper's section 7: three)."""
-    targets: int = Field(6, ge=1)
-    """Targets planned for (top-k superpixels by priority). More than `pushes`: the pushes
-    run on the first safe plans in priority order, and a target whose push is unreachable,
-    blocked or unsafe gives its turn to the next one (the paper's section 7 runs three pushes
-    on the three most likely anomalies; here the three most likely that can be pushed)."""
-    passes: int = Field(3, ge=1)
-    """Pushbroom passes, side by side across the track (`pass_plans`)."""
-    pass_spacing: float = Field(0.10, gt=0)
-    """Cross-track distance between neighbouring passes, m."""
-    pass_centre_x: float = 0.40
-    """Cross-track (world x) position of the middle of the passes, m."""
-    scan_y_start: float = 0.14
-    """World y of a pass's first line, m (passes sweep towards -y)."""
-    scan_y_end: float = -0.14
-    """Nominal world y of a pass's last line, m."""
-    scan_height: float = Field(0.70, gt=0)
-    """Camera height above the table plane during a pass, m."""
-    scan_speed: float = Field(0.01, gt=0)
-    """Rail speed during a pass, m/s (0.6 mm between 60 ms lines at 1 cm/s)."""
-    registration: Literal["geometric", "homography"] = "geometric"
-    """Registration mode of `register_scan`."""
-    registration_truth: bool = False
-    """With a truth source that maps pass pixels to the ToF frame, write that map so the
-    registration record reports its reprojection error (one extra ray cast per line)."""
-    reference_lines: int = Field(100, ge=2)
-    """Lines of the dark and of the white reference."""
-    white_tile: tuple[float, float] = (float(WHITE_TILE_CENTRE[0]), float(WHITE_TILE_CENTRE[1]))
-    """World (x, y) of the white reference tile's centre, m (the simulated cell's)."""
-    white_sweep: float = Field(0.03, gt=0)
-    """Rail travel of the white reference sweep, centred on the tile, m."""
-    rescan: Literal["full", "tof"] = "full"
-    """After the pushes: the full scan again, or the ToF frame only."""
-    move_speed: float = Field(0.1, gt=0)
-    """Rail speed of positioning moves, m/s."""
-    joint_speed: float = Field(1.0, gt=0)
-    """Speed of the leading joint in joint-space moves, rad/s."""
-    waypoint_step: float = Field(0.05, gt=0)
-    """Largest joint travel between the waypoints a planned joint-space segment is driven
-    through, rad."""
-    move_timeout: float = Field(60.0, gt=0)
-    """Bound of every positioning move, capture and reference, s."""
-    sweep_margin: float = Field(30.0, gt=0)
-    """Slack of a sweep's bound beyond its nominal duration, s."""
-    line_timeout: float = Field(10.0, gt=0)
-    """Bound of the wait for the rail to start and for each pushbroom line, s."""
-    warm_timeout: float = Field(7200.0, gt=0)
-    """Bound of the lamp warm-up, s (the simulated lamp's time constant is 23 min)."""
-
-    @model_validator(mode="after")
-    def _scan_direction(self) -> CycleSettings:
-        if not self.scan_y_start > self.scan_y_end:
-            raise ValueError("scan_y_start must be above scan_y_end (passes sweep towards -y)")
-        return self
 
 
 async def _no_checkpoint(where: str) -> None:

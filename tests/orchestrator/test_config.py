@@ -24,6 +24,8 @@ from clutterscope.orchestrator._config import (
     zenoh_config,
 )
 from clutterscope.orchestrator._errors import UserError
+from clutterscope.orchestrator._settings import CycleSettings, SettingsError, merged_settings
+from clutterscope.orchestrator.cli import main
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -246,6 +248,72 @@ def test_a_password_is_never_shown(tmp_path: Path) -> None:
     with pytest.raises(UserError) as exc:
         load_config(_write(tmp_path, data))
     assert "zenoh.password" in str(exc.value) and "hunter2" not in str(exc.value)
+
+
+# --- the cycle section is what a start runs with ---------------------------------------
+
+
+def test_every_cycle_setting_can_be_set_in_the_file(tmp_path: Path) -> None:
+    assert type(default_config().cycle) is CycleSettings
+    data = _sample()
+    data["cycle"].update(
+        scan_speed=0.02,
+        scan_y_start=0.1,
+        scan_y_end=-0.1,
+        white_tile=[0.4, -0.25],
+        move_timeout=30.0,
+        registration_truth=True,
+    )
+    config = load_config(_write(tmp_path, data))
+    cycle = config.cycle
+    assert (cycle.scan_speed, cycle.scan_y_start, cycle.scan_y_end) == (0.02, 0.1, -0.1)
+    assert cycle.white_tile == (0.4, -0.25) and cycle.move_timeout == 30.0
+    assert cycle.registration_truth is True
+
+
+@pytest.mark.parametrize("sample", [SIM_SAMPLE, MULTIHOST_SAMPLE], ids=lambda p: p.name)
+def test_a_file_config_validate_accepts_is_one_a_start_accepts(sample: Path) -> None:
+    cycle = load_config(sample).cycle
+    # The daemon's start merges the rpc's settings over the section's dump and validates again.
+    assert CycleSettings.model_validate(cycle.model_dump()) == cycle
+    assert merged_settings(cycle, {}) == cycle
+    assert merged_settings(cycle, {"pushes": 1}) == cycle.model_copy(update={"pushes": 1})
+
+
+def test_the_smallest_values_a_file_may_set_a_start_runs_with(tmp_path: Path) -> None:
+    data = _sample()
+    data["cycle"].update(reference_lines=2, pushes=0, targets=1, passes=1)
+    cycle = load_config(_write(tmp_path, data)).cycle
+    assert merged_settings(cycle, {"detector": cycle.detector}) == cycle
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "problem"),
+    [
+        ("reference_lines", 1, "reference_lines: Input should be greater than or equal to 2"),
+        ("pushes", -1, "pushes: Input should be greater than or equal to 0"),
+        ("detector", "Not A Plugin", "detector: String should match pattern"),
+        ("scan_speed", 0, "scan_speed: Input should be greater than 0"),
+        ("pass_centre_x", float("inf"), "pass_centre_x: Input should be a finite number"),
+        ("pushs", 1, "pushs: unknown key"),
+        ("scan_y_end", 0.5, "scan_y_start must be above scan_y_end: passes sweep towards -y"),
+    ],
+)
+def test_config_validate_and_a_start_refuse_the_same_settings_in_the_same_words(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], key: str, value: Any, problem: str
+) -> None:
+    data = _sample()
+    data["cycle"][key] = value
+    path = _write(tmp_path, data)
+    assert main(["config", "validate", str(path)]) == 2
+    (file_line,) = capsys.readouterr().err.strip().splitlines()
+    with pytest.raises(SettingsError) as exc:
+        merged_settings(default_config().cycle, {key: value})
+    (start_line,) = exc.value.problems
+    assert start_line.startswith(problem)
+    # config validate names the file and the section (or the key in it); then the same words.
+    where = "cycle." if start_line.startswith(f"{key}: ") else "cycle: "
+    assert file_line == f"clutterscope: error: {path}: {where}{start_line}"
 
 
 # --- file errors --------------------------------------------------------------------------

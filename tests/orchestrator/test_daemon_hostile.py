@@ -12,6 +12,8 @@ from daemons import DaemonThread, daemon_config
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from clutterscope.orchestrator._settings import SettingsError, merged_settings
+
 pytestmark = pytest.mark.slow
 
 CELL = "sim-cell"
@@ -137,6 +139,20 @@ def test_huge_payloads_are_refused_before_parsing(session, daemon):
             session, f"clutterscope/{CELL}/{component}/rpc/{verb}", b"{" + b" " * (4 << 20) + b"}"
         )
         assert json.loads(reply.err.payload.to_bytes())["code"] == "too_large"
+
+
+def test_a_start_refuses_settings_in_the_words_of_config_validate(session, daemon):
+    # The start rpc validates with the model of the configuration's cycle section.
+    for bad in ({"reference_lines": 1}, {"scan_y_end": 0.5}, {"pushs": 3}):
+        with pytest.raises(SettingsError) as exc:
+            merged_settings(daemon.config.cycle, bad)
+        payload = json.dumps({"settings": bad}).encode()
+        reply = ask(session, f"clutterscope/{CELL}/orchestrator/rpc/start", payload)
+        assert reply.err is not None, f"start accepted {bad}"
+        body = json.loads(reply.err.payload.to_bytes())
+        assert body["code"] == "bad_request"
+        assert body["message"] == "\n".join(f"settings: {p}" for p in exc.value.problems)
+    assert body["message"].startswith("settings: pushs: unknown key")
 
 
 def test_nothing_changed_and_the_daemon_still_answers(session, daemon):
