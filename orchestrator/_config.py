@@ -10,7 +10,7 @@ such as ``deploy/cell.yaml: drivers.lamp.backnd: unknown key``.
 The ``cycle:`` section is `CycleSettings` (`clutterscope.orchestrator._settings`), the same
 model every ``cycle start`` validates its settings with, merged over that section: every
 setting of a cycle can be set in the file, and a file this module accepts is one a start
-accepts.
+accepts (the detector and planner names are looked up in the daemon's plugins at the start).
 
 Driver nodes (``clutterscope driver serve KIND --config FILE``) read the same file as the
 daemon: `load_driver_node_config(path, kind)` takes the kind's `drivers` entry, which must say
