@@ -19,11 +19,9 @@ import zenoh
 from ._bus import Bus, Subscription
 from ._errors import NoResponder, RemoteError, RequestTimeout, UserError
 from ._keys import ORCHESTRATOR
+from ._status import CYCLE_END_EVENTS
 
 __all__ = ["CYCLE_END_EVENTS", "DaemonClient"]
-
-CYCLE_END_EVENTS = frozenset({"cycle.succeeded", "cycle.failed", "cycle.stopped"})
-"""Events that close a cycle (the run's final status is in their name)."""
 
 
 class DaemonClient:

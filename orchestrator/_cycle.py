@@ -30,8 +30,9 @@ from clutterscope.drivers import DriverError, Stoppable
 
 from ._errors import TransitionError
 from ._runstore import RunStore
-from ._stages import STAGE_FUNCTIONS, STAGES, CellDrivers, CycleContext, CycleSettings
-from ._state import STAGE_STATES, CycleState, StateMachine, Transition
+from ._stages import STAGE_FUNCTIONS, CellDrivers, CycleContext, CycleSettings
+from ._state import STAGE_TABLE, CycleState, StateMachine, Transition
+from ._status import CycleEnd, RunStatus
 
 __all__ = ["CycleRunner", "CycleSpec", "Interlock", "LampPolicy"]
 
@@ -95,7 +96,8 @@ class CycleRunner:
             it faults the cycle. None: no bound.
         publish: Called with every event (transitions included) to put on the bus.
         liveliness: Returns the names of device nodes that are not alive (an interlock).
-        stages: The coroutine of each stage by name (`STAGE_FUNCTIONS`; tests inject their own).
+        stages: The coroutine of each stage by name (`STAGE_FUNCTIONS` as it is now, copied;
+            tests inject their own). The order and states are `STAGE_TABLE`'s.
     """
 
     def __init__(
@@ -334,7 +336,8 @@ class CycleRunner:
             self._commanded.append(device)
 
     async def _cycle(self, run: RunStore, spec: CycleSpec) -> None:
-        status, cause = "succeeded", None
+        status: RunStatus = RunStatus.SUCCEEDED
+        cause: str | None = None
         end_state = CycleState.IDLE
         monitor: asyncio.Task[None] | None = None
         try:
@@ -351,11 +354,12 @@ class CycleRunner:
             monitor = asyncio.create_task(
                 self._watch_interlocks(asyncio.current_task()), name=f"interlocks-{run.run_id}"
             )
-            for name in STAGES:
-                if name != STAGES[0]:
+            for stage in STAGE_TABLE:
+                name = stage.name
+                if stage is not STAGE_TABLE[0]:
                     await self._checkpoint(f"before {name}")
                 self.stage = name
-                self.machine.transition(STAGE_STATES[name], f"stage {name}")
+                self.machine.transition(stage.state, f"stage {name}")
                 run.stage_started(name)
                 self._publish(f"cycle.{name}.started", {"run_id": run.run_id})
                 try:
@@ -368,10 +372,10 @@ class CycleRunner:
                     run.stage_completed(name, **(summary if isinstance(summary, dict) else {}))
                 self._publish(f"cycle.{name}.completed", {"run_id": run.run_id, **_brief(summary)})
         except _Stopped as stopped:
-            status, cause = "stopped", f"stopped by the operator at {stopped}"
+            status, cause = RunStatus.STOPPED, f"stopped by the operator at {stopped}"
         except asyncio.CancelledError:
             kind, cause = self._cancel_reason or ("failed", "cancelled")
-            status = "failed"
+            status = RunStatus.FAILED
             end_state = {
                 "estop": CycleState.ESTOPPED,
                 "fault": CycleState.FAULTED,
@@ -382,7 +386,7 @@ class CycleRunner:
                 raise
         except Exception as exc:  # the cycle's backstop: any failure faults the cycle
             logger.exception("cycle %s failed in %s", run.run_id, self.stage)
-            status, cause, end_state = "failed", _describe(exc), CycleState.FAULTED
+            status, cause, end_state = RunStatus.FAILED, _describe(exc), CycleState.FAULTED
         finally:
             # From here on a cancel (an interrupt, an abort) waits for the backstop instead
             # of cutting it short: the await below is the first point it could land.
@@ -390,12 +394,12 @@ class CycleRunner:
             if monitor is not None:
                 monitor.cancel()
                 await asyncio.gather(monitor, return_exceptions=True)
-        await self._finish(run, status, cause, end_state, success=status == "succeeded")
+        await self._finish(run, status, cause, end_state, success=status is RunStatus.SUCCEEDED)
 
     async def _finish(
         self,
         run: RunStore,
-        status: str,
+        status: RunStatus,
         cause: str | None,
         end_state: CycleState,
         *,
@@ -410,7 +414,7 @@ class CycleRunner:
     async def _close_cycle(
         self,
         run: RunStore,
-        status: str,
+        status: RunStatus,
         cause: str | None,
         end_state: CycleState,
         *,
@@ -418,13 +422,13 @@ class CycleRunner:
     ) -> None:
         everything = end_state is CycleState.ESTOPPED
         devices = self._all_devices() if everything else list(self._commanded)
-        if status != "succeeded" or everything:
+        if status is not RunStatus.SUCCEEDED or everything:
             await self._stop_devices(devices, success=success)
-        await self._apply_lamp_policy(failed=status != "succeeded")
+        await self._apply_lamp_policy(failed=status is not RunStatus.SUCCEEDED)
         run.finish(status, cause)
-        self.last_error = cause if status == "failed" else None
+        self.last_error = cause if status is RunStatus.FAILED else None
         self._publish(
-            f"cycle.{status}", {"run_id": run.run_id, "cause": cause, "path": str(run.path)}
+            CycleEnd.of(status).value, {"run_id": run.run_id, "cause": cause, "path": str(run.path)}
         )
         state = self.state
         if state is not end_state:

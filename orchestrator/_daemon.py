@@ -44,6 +44,7 @@ from ._proxies import PROXIES, DriverProxy
 from ._runstore import RunStore, RunStoreError, list_runs
 from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
 from ._stages import CellDrivers, CycleContext, CycleSettings
+from ._status import CYCLE_END_EVENTS, RunStatus
 from ._truth import SimulatedTruth
 
 __all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
@@ -52,8 +53,6 @@ logger = logging.getLogger(__name__)
 
 
 _STATE_HEARTBEAT = 1.0
-# The runner's last event of a cycle, whatever its outcome; the daemon is idle after it.
-_CYCLE_ENDS = frozenset({"cycle.succeeded", "cycle.failed", "cycle.stopped"})
 
 
 class _Start(Params):
@@ -205,11 +204,11 @@ class Daemon:
         if not self.run_root.is_dir():
             return marked
         for summary in list_runs(self.run_root):
-            if summary.status != "running":
+            if summary.status != RunStatus.RUNNING:
                 continue
             try:
                 run = RunStore.open(summary.path)
-                run.finish("interrupted", "the daemon stopped while the cycle ran")
+                run.finish(RunStatus.INTERRUPTED, "the daemon stopped while the cycle ran")
                 marked.append(run.run_id)
                 logger.warning("run %s was interrupted by a daemon restart", run.run_id)
             except RunStoreError as exc:
@@ -482,7 +481,7 @@ class Daemon:
         except Exception:  # observers never affect the cycle
             logger.exception("publishing %s failed", name)
         self.registry.notify(event)
-        if name in _CYCLE_ENDS:
+        if name in CYCLE_END_EVENTS:  # the runner's last event of a cycle: the daemon is idle
             self._release_memory_later()
 
     def _release_memory_later(self) -> None:

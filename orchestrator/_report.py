@@ -64,6 +64,7 @@ from ._figures import (
     save_timeline,
     save_tof_frame,
 )
+from ._state import STAGE_TABLE, CycleState
 
 __all__ = ["FIGURES_DIR", "REPORT_NAME", "STAGES", "StageStatus", "stage_statuses", "write_report"]
 
@@ -72,17 +73,25 @@ logger = logging.getLogger(__name__)
 REPORT_NAME = "report.html"
 FIGURES_DIR = "report"
 
-#: The cycle's stages in order, each with the folder it writes and the file that shows it
-#: finished (None: the stage writes no folder). A ``run.json`` ``stages`` entry of the same
-#: name takes precedence over the files.
-STAGES: tuple[tuple[str, str | None, str | None], ...] = (
-    ("prepare", None, None),
-    ("scan", "scan", SCAN_FILES.tof_rgb),
-    ("register", "scene", SCENE_MANIFEST),
-    ("detect", "detect", "scores.npy"),
-    ("plan", "plan", "plans.json"),
-    ("push", "push", "pushes.json"),
-    ("rescan", "rescan", SCAN_FILES.tof_rgb),
+# The file in each stage's folder that shows the stage finished (None: it writes no folder
+# of its own). Every stage the report judges from the files needs one here.
+_EVIDENCE: dict[str, str | None] = {
+    "prepare": None,
+    "scan": SCAN_FILES.tof_rgb,
+    "register": SCENE_MANIFEST,
+    "detect": "scores.npy",
+    "plan": "plans.json",
+    "push": "pushes.json",
+    "rescan": SCAN_FILES.tof_rgb,
+}
+
+#: The cycle's stages in order (`_state.STAGE_TABLE`) but the report itself, each with the
+#: folder it writes and the file that shows it finished (None: the stage writes no folder).
+#: A ``run.json`` ``stages`` entry of the same name takes precedence over the files.
+STAGES: tuple[tuple[str, str | None, str | None], ...] = tuple(
+    (stage.name, stage.folder, _EVIDENCE[stage.name])
+    for stage in STAGE_TABLE
+    if stage.state is not CycleState.REPORTING
 )
 
 # What a section may meet in a damaged run folder; anything else is a bug and propagates.

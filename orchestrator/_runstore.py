@@ -13,7 +13,8 @@ A run id is ``<UTC time>-<label>-<suffix>``, for example
 ``20261214T151800Z-lemons-bags-s0-ab12``: it sorts by creation time, the label says what ran
 and the short random suffix keeps two runs started in the same second apart.
 
-`run.json` (schema 1; other modules and the report read these key names)::
+`run.json` (schema 1, described by `RunRecord`; other modules and the report read these key
+names)::
 
     {"schema": 1, "run_id", "label", "created", "updated",
      "status": "running" | "succeeded" | "failed" | "stopped" | "interrupted", "cause",
@@ -24,6 +25,12 @@ and the short random suffix keeps two runs started in the same second apart.
      "results": {"auc_roc", "auc_pr", "exposed_before_px", "exposed_after_px",
                  "exposure_change_pct", "pushes": [...], ...},
      "events": [{"time", "kind", "message", ...}]}
+
+`RunStore.open` validates the record against `RunRecord` (and `list_runs` lists a record that
+does not validate with its error), so a malformed run.json is a `RunStoreError` naming the
+field, not a KeyError later. The models only check: the record stays the parsed JSON and is
+written back as it was read, so opening and closing a run changes nothing else in it. Stage
+entries, results, pushes and events take keys of their own (``extra="allow"``).
 
 Every write goes to a temporary file in the run folder, is fsynced and then renamed over
 `run.json` (`os.replace`), so a process killed at any moment leaves the previous or the new
@@ -57,23 +64,33 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePath
 from types import TracebackType
-from typing import Any, Literal, Self, get_args
+from typing import Annotated, Any, Literal, Self
 
 import cv2
 import numpy as np
 import numpy.typing as npt
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 
 from clutterscope.core import raw_header
+
+from ._status import FINAL_STATUSES, RunStatus
 
 __all__ = [
     "FINAL_STATUSES",
     "RUN_FILE",
     "SCHEMA",
     "EnviLineWriter",
+    "EventRecord",
+    "PushRecord",
+    "RunRecord",
+    "RunResults",
     "RunStatus",
     "RunStore",
     "RunStoreError",
     "RunSummary",
+    "ScenarioRecord",
+    "StageEntry",
+    "TransitionRecord",
     "WriterOverflowError",
     "jsonable",
     "list_runs",
@@ -87,10 +104,6 @@ SCHEMA = 1
 """Version of the `run.json` layout."""
 RUN_FILE = "run.json"
 """The record's file name inside a run folder."""
-
-RunStatus = Literal["running", "succeeded", "failed", "stopped", "interrupted"]
-FINAL_STATUSES: frozenset[str] = frozenset(get_args(RunStatus)) - {"running"}
-"""Statuses `RunStore.finish` accepts."""
 
 _RESULT_DEFAULTS: dict[str, Any] = {
     "auc_roc": None,
@@ -120,6 +133,127 @@ def _iso(moment: dt.datetime) -> str:
 
 def _parse_iso(text: str) -> dt.datetime:
     return dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
+
+
+def _iso_time(text: str) -> str:
+    try:
+        _parse_iso(text)
+    except ValueError:
+        raise ValueError(f"{text!r} is not an ISO 8601 time") from None
+    return text
+
+
+IsoTime = Annotated[str, AfterValidator(_iso_time)]
+"""An ISO 8601 time as run.json writes it (``2026-12-14T15:18:00.123Z``)."""
+
+
+class _Fixed(BaseModel):
+    """A part of run.json with exactly these keys."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class _Open(BaseModel):
+    """A part of run.json that stages or plugins add keys to."""
+
+    model_config = ConfigDict(extra="allow", frozen=True, populate_by_name=True)
+
+
+class TransitionRecord(_Fixed):
+    """One state change: ``{"time", "elapsed_s", "from", "to", "reason"}``."""
+
+    time: IsoTime
+    elapsed_s: float
+    """Seconds since the run was created."""
+    from_state: str = Field(alias="from")
+    """The state left, by name (``"IDLE"``)."""
+    to_state: str = Field(alias="to")
+    """The state entered."""
+    reason: str = ""
+
+
+class StageEntry(_Open):
+    """``stages.<name>``: its status and time, then the stage's own summary fields."""
+
+    status: Literal["running", "completed", "failed"]
+    started: IsoTime
+    seconds: float = 0.0
+    """Run time; 0 while running."""
+    cause: str | None = None
+    """Why it failed."""
+
+
+class PushRecord(_Open):
+    """One entry of ``results.pushes`` as the push stage writes it."""
+
+    index: int | None = None
+    """The push's number in the cycle, from 0."""
+    plan: int | None = None
+    """Its plan's index in plan/plans.json."""
+    target: Any = None
+    status: str
+    """``running``, ``completed`` or ``failed``."""
+    rail_position_m: float | None = None
+    start_world_m: list[float] | None = None
+    end_world_m: list[float] | None = None
+    direction_deg: float | None = None
+    executed: list[dict[str, Any]] = Field(default_factory=list)
+    """The motions that ran, in order."""
+    wall_seconds: float | None = None
+    cause: str | None = None
+
+
+class RunResults(_Open):
+    """``results``: the cycle's measures; stages add their own keys (``stage_seconds``...)."""
+
+    auc_roc: float | None = None
+    auc_pr: float | None = None
+    exposed_before_px: float | None = None
+    exposed_after_px: float | None = None
+    exposure_change_pct: float | None = None
+    pushes: list[PushRecord] = Field(default_factory=list)
+
+
+class ScenarioRecord(_Fixed):
+    """``scenario``: the simulated scenario a run works on."""
+
+    name: str
+    seed: int
+
+
+class EventRecord(_Open):
+    """One entry of ``events``: a notable warning or note, with fields of its own."""
+
+    time: IsoTime
+    kind: str
+    message: str
+
+
+class RunRecord(_Fixed):
+    """The whole of run.json, schema `SCHEMA`.
+
+    The keys that every schema-1 record has had are required (``schema``, ``run_id``,
+    ``status``, ``created``, ``stages``, ``results``, ``transitions``); the others default
+    to what `RunStore.create` writes.
+    """
+
+    schema_version: Literal[1] = Field(alias="schema")
+    """`SCHEMA`; a change of the layout bumps it (and the reader keeps reading the old one)."""
+    run_id: str
+    label: str | None = None
+    created: IsoTime
+    updated: IsoTime | None = None
+    status: RunStatus
+    cause: str | None = None
+    config: dict[str, Any] = Field(default_factory=dict)
+    versions: dict[str, Any] = Field(default_factory=dict)
+    drivers: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    """The driver behind each device kind."""
+    scenario: ScenarioRecord | None = None
+    transitions: list[TransitionRecord]
+    stages: dict[str, StageEntry]
+    results: RunResults
+    events: list[EventRecord] = Field(default_factory=list)
 
 
 def jsonable(value: Any) -> Any:
@@ -244,7 +378,7 @@ class RunStore:
             "label": label,
             "created": _iso(created),
             "updated": _iso(created),
-            "status": "running",
+            "status": RunStatus.RUNNING.value,
             "cause": None,
             "config": jsonable(dict(config)),
             "versions": jsonable(dict(versions) if versions is not None else _own_version()),
@@ -267,6 +401,7 @@ class RunStore:
         else:  # pragma: no cover - 16 collisions of a 16-bit suffix in one second
             raise RunStoreError(f"{root}: could not find a free run id for {label!r}")
         record["run_id"] = run_id
+        RunRecord.model_validate(record)  # what is written is what `open` reads back
         store = cls(path, record)
         store._write()
         logger.info("run %s created in %s", run_id, root)
@@ -277,7 +412,8 @@ class RunStore:
         """Open an existing run folder.
 
         Raises:
-            RunStoreError: If there is no readable, schema-1 `run.json` in `path`.
+            RunStoreError: If there is no readable, schema-1 `run.json` in `path`, or it
+                does not validate as a `RunRecord`.
         """
         return cls(path, _read_record(path))
 
@@ -294,10 +430,10 @@ class RunStore:
         return str(self._record["run_id"])
 
     @property
-    def status(self) -> str:
+    def status(self) -> RunStatus:
         """The run's status."""
         with self._lock:
-            return str(self._record["status"])
+            return RunStatus(self._record["status"])
 
     @property
     def record(self) -> dict[str, Any]:
@@ -411,16 +547,18 @@ class RunStore:
             self._record.setdefault("events", []).append(entry)
             self._write(now)
 
-    def finish(self, status: str, cause: str | None = None) -> None:
+    def finish(self, status: RunStatus | str, cause: str | None = None) -> None:
         """Set the final status ("succeeded", "failed", "stopped" or "interrupted").
 
         Raises:
             ValueError: For any other status.
         """
         if status not in FINAL_STATUSES:
-            raise ValueError(f"a run finishes as one of {sorted(FINAL_STATUSES)}, not {status!r}")
+            names = sorted(s.value for s in FINAL_STATUSES)
+            raise ValueError(f"a run finishes as one of {names}, not {status!r}")
+        status = RunStatus(status)
         with self._lock:
-            self._record["status"] = status
+            self._record["status"] = status.value
             self._record["cause"] = cause
             self._write()
         logger.info("run %s %s%s", self.run_id, status, f": {cause}" if cause else "")
@@ -484,7 +622,23 @@ def _read_record(path: Path) -> dict[str, Any]:
         raise RunStoreError(f"{file}: not a run record (missing {', '.join(missing)})")
     if record["schema"] != SCHEMA:
         raise RunStoreError(f"{file}: run record schema {record['schema']!r}, expected {SCHEMA}")
+    try:
+        RunRecord.model_validate(record)
+    except ValidationError as exc:
+        raise RunStoreError(f"{file}: not a valid run record ({_errors(exc)})") from exc
     return record
+
+
+def _errors(exc: ValidationError, limit: int = 3) -> str:
+    """The first `limit` problems of a validation, each as ``where: what``."""
+    problems = exc.errors(include_url=False)
+    parts = [
+        f"{'.'.join(str(p) for p in error['loc']) or 'record'}: {error['msg']}"
+        for error in problems[:limit]
+    ]
+    if len(problems) > limit:
+        parts.append(f"and {len(problems) - limit} more")
+    return "; ".join(parts)
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ the same Protocols), writes its files into the run folder, records its JSON-read
 state machine) calls ``stage_started`` / ``stage_failed`` and records the transitions;
 `run_stage` does the same for a caller without one (tests, replays).
 
-Order (`STAGES`), files and what each stage leaves the cell in:
+Order (`STAGES`, from `_state.STAGE_TABLE`), files and what each stage leaves the cell in:
 
 1. `prepare`: lamp on and warm, rail homed, arm and rail at the ToF home pose, dark
    reference (shutter closed) and white reference (a slow sweep over the Spectralon tile)
@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import inspect
 import json
 import logging
 import math
@@ -109,6 +110,7 @@ from ._runstore import (
     jsonable,
     write_json_atomic,
 )
+from ._state import STAGE_NAMES, STAGE_TABLE
 from ._truth import PassTruthSource, TruthSource
 
 __all__ = [
@@ -134,17 +136,8 @@ logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
-STAGES: tuple[str, ...] = (
-    "prepare",
-    "scan",
-    "register",
-    "detect",
-    "plan",
-    "push",
-    "rescan",
-    "report",
-)
-"""The stages of one cycle, in order (states PREPARING ... REPORTING of the state machine)."""
+STAGES: tuple[str, ...] = STAGE_NAMES
+"""The stages of one cycle, in order (`_state.STAGE_TABLE`, states PREPARING ... REPORTING)."""
 
 # The white reference must be clearly brighter than the dark one; less means the lamp is off
 # or the tile is not under the camera (12-bit counts).
@@ -1218,17 +1211,30 @@ def _report_writer() -> Callable[[Path], Path] | None:
     return write_report
 
 
-STAGE_FUNCTIONS: dict[str, Callable[[CycleContext], Awaitable[dict[str, Any]]]] = {
-    "prepare": prepare,
-    "scan": scan,
-    "register": register,
-    "detect": detect,
-    "plan": plan,
-    "push": push,
-    "rescan": rescan,
-    "report": report,
-}
-"""Each stage's coroutine by name, in `STAGES` order."""
+StageFunction = Callable[[CycleContext], Awaitable[dict[str, Any]]]
+"""A stage's coroutine: ``async def NAME(ctx) -> dict``."""
+
+
+def _stage_functions() -> dict[str, StageFunction]:
+    """Each record of `STAGE_TABLE` with the coroutine it names in this module."""
+    functions: dict[str, StageFunction] = {}
+    for stage in STAGE_TABLE:
+        function = globals().get(stage.coroutine)
+        if not inspect.iscoroutinefunction(function):
+            raise RuntimeError(
+                f"STAGE_TABLE: stage {stage.name!r} names {stage.coroutine!r}, which is not "
+                f"a coroutine function of {__name__}"
+            )
+        functions[stage.name] = function
+    return functions
+
+
+STAGE_FUNCTIONS: dict[str, StageFunction] = _stage_functions()
+"""Each stage's coroutine by name, in `STAGES` order (from `_state.STAGE_TABLE`).
+
+The lookup `run_stage` uses and the runner copies when it is built (`CycleRunner(stages=)`
+replaces it); a test may patch an entry before that.
+"""
 
 
 async def run_stage(ctx: CycleContext, name: str) -> dict[str, Any]:

@@ -15,6 +15,16 @@
 
 Verbs (`start`, `pause`, `resume`, `stop`, `abort`, `estop`, `reset`) are the daemon's;
 this module only knows which moves are legal. An illegal one raises `TransitionError`.
+
+`STAGE_TABLE` is the one list of the cycle's stages: each `StageRecord` names the stage, the
+state it runs in, its coroutine in `clutterscope.orchestrator._stages` and the run folder it
+writes. Everything else that lists stages derives from it: `STAGE_NAMES`, `STAGE_STATES`,
+the working states and their order in the transition table here, `_stages.STAGES` and
+`_stages.STAGE_FUNCTIONS`, the runner's order in `_cycle` and `_report.STAGES`. It lives here,
+the lowest module that needs it: this module imports nothing else of the cycle, so the
+stages, the runner and the report can all import it without a cycle. The coroutine is named
+rather than held for the same reason (`_stages` imports this module); `_stages` checks at
+import that every named coroutine exists.
 """
 
 from __future__ import annotations
@@ -28,10 +38,13 @@ from dataclasses import dataclass
 from ._errors import TransitionError
 
 __all__ = [
+    "STAGE_NAMES",
     "STAGE_STATES",
+    "STAGE_TABLE",
     "TRANSITIONS",
     "WORKING_STATES",
     "CycleState",
+    "StageRecord",
     "StateMachine",
     "Transition",
 ]
@@ -58,17 +71,47 @@ class CycleState(enum.StrEnum):
 
 S = CycleState
 
-STAGE_STATES: dict[str, CycleState] = {
-    "prepare": S.PREPARING,
-    "scan": S.SCANNING,
-    "register": S.REGISTERING,
-    "detect": S.DETECTING,
-    "plan": S.PLANNING,
-    "push": S.PUSHING,
-    "rescan": S.RESCANNING,
-    "report": S.REPORTING,
-}
+
+@dataclass(frozen=True)
+class StageRecord:
+    """One stage of the cycle.
+
+    Attributes:
+        name: The stage's name (run.json's ``stages.<name>``, the ``cycle.<name>.*`` events).
+        state: The state of the machine while it runs; each stage has its own.
+        coroutine: The name of its ``async def NAME(ctx) -> dict`` in `_stages`.
+        folder: The run folder it writes (``runs/<run-id>/<folder>/``), or None when it
+            writes none of its own.
+    """
+
+    name: str
+    state: CycleState
+    coroutine: str
+    folder: str | None
+
+
+STAGE_TABLE: tuple[StageRecord, ...] = (
+    StageRecord("prepare", S.PREPARING, "prepare", None),  # its references go into scan/
+    StageRecord("scan", S.SCANNING, "scan", "scan"),
+    StageRecord("register", S.REGISTERING, "register", "scene"),
+    StageRecord("detect", S.DETECTING, "detect", "detect"),
+    StageRecord("plan", S.PLANNING, "plan", "plan"),
+    StageRecord("push", S.PUSHING, "push", "push"),
+    StageRecord("rescan", S.RESCANNING, "rescan", "rescan"),
+    StageRecord("report", S.REPORTING, "report", "report"),  # and report.html beside it
+)
+"""The stages of one cycle, in the order they run."""
+
+STAGE_NAMES: tuple[str, ...] = tuple(stage.name for stage in STAGE_TABLE)
+"""The stages' names, in order."""
+
+STAGE_STATES: dict[str, CycleState] = {stage.name: stage.state for stage in STAGE_TABLE}
 """The state each cycle stage runs in."""
+
+if len(set(STAGE_NAMES)) != len(STAGE_TABLE) or len(set(STAGE_STATES.values())) != len(
+    STAGE_TABLE
+):  # pragma: no cover - a table edited wrongly
+    raise RuntimeError("STAGE_TABLE: every stage needs a name and a state of its own")
 
 WORKING_STATES: frozenset[CycleState] = frozenset(STAGE_STATES.values())
 """States in which a cycle is running."""

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from ._errors import UserError
+from ._status import CYCLE_END_EVENTS, RunStatus
 
 __all__ = ["add_commands"]
 
@@ -293,10 +294,10 @@ class _StageProgress:
     """A rich progress display of the stages while a cycle runs (stderr)."""
 
     def __init__(self, enabled: bool) -> None:
-        from ._stages import STAGES
+        from ._state import STAGE_NAMES
 
         self.enabled = enabled
-        self.stages = STAGES
+        self.stages = STAGE_NAMES
         self._progress: Any = None
         self._task: Any = None
         self._done = 0
@@ -424,7 +425,7 @@ def _cmd_cycle_start(args: argparse.Namespace) -> int:
         _print_json(summary)
     else:
         _print_summary(summary)
-    return 0 if summary["status"] == "succeeded" else 1
+    return 0 if summary["status"] == RunStatus.SUCCEEDED else 1
 
 
 def _cmd_cycle_verb(args: argparse.Namespace) -> int:
@@ -548,7 +549,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         _print_json(summary)
     else:
         _print_summary(summary)
-    return 0 if summary["status"] == "succeeded" else 1
+    return 0 if summary["status"] == RunStatus.SUCCEEDED else 1
 
 
 def _free_port() -> int:
@@ -607,7 +608,7 @@ def evaluate_scenarios_command(args: argparse.Namespace) -> int:
             parts = name.split(".")
             if name.startswith("cycle.") and parts[-1] == "started":
                 progress.update(task, description=f"{scenario} seed {seed}: {parts[1]}")
-            elif name in ("cycle.succeeded", "cycle.failed", "cycle.stopped"):
+            elif name in CYCLE_END_EVENTS:
                 progress.advance(task)
 
         outcomes = _run(
@@ -626,7 +627,7 @@ def evaluate_scenarios_command(args: argparse.Namespace) -> int:
         _print_json([s.to_dict() for s in summaries])
     else:
         _print_tables(summaries, settings, ablation=args.ablation)
-    failed = [o for o in outcomes if o.status != "succeeded"]
+    failed = [o for o in outcomes if o.status != RunStatus.SUCCEEDED]
     for o in failed:
         print(f"{o.scenario} seed {o.seed}: {o.status} ({o.cause}) {o.run_path}", file=sys.stderr)
     return 1 if failed else 0

@@ -397,3 +397,113 @@ def test_a_block_goes_to_the_writer_whole_and_is_checked_as_a_line_is(tmp_path):
         writer.write_block(np.stack([line(k) for k in range(5)]))  # longer than max_behind
     assert writer.lines == 5
     np.testing.assert_array_equal(np.asarray(envi.open(str(header)).load())[4], line(4))
+
+
+#: A run.json as schema 1 has always written it (an old run's, by hand: ints where floats
+#: could be, a push record and a stage's own fields), to check it opens unchanged.
+OLD_RECORD = {
+    "schema": 1,
+    "run_id": "20261201T120000Z-lemons-bags-s0-ab12",
+    "label": "lemons-bags-s0",
+    "created": "2026-12-01T12:00:00.000Z",
+    "updated": "2026-12-01T12:10:00.000Z",
+    "status": "running",
+    "cause": None,
+    "config": {"cycle": {"pushes": 1}},
+    "versions": {"clutterscope": "0.1.0"},
+    "drivers": {"arm": {"backend": "mock", "node": "embedded", "params": {}, "alive": True}},
+    "scenario": {"name": "lemons-bags", "seed": 0},
+    "transitions": [
+        {
+            "time": "2026-12-01T12:00:00.010Z",
+            "elapsed_s": 0,
+            "from": "IDLE",
+            "to": "PREPARING",
+            "reason": "stage prepare",
+        }
+    ],
+    "stages": {
+        "prepare": {
+            "status": "completed",
+            "started": "2026-12-01T12:00:00.010Z",
+            "seconds": 3,
+            "white_lines": 100,
+        },
+        "push": {"status": "running", "started": "2026-12-01T12:05:00.000Z", "seconds": 0.0},
+    },
+    "results": {
+        "auc_roc": 1,
+        "auc_pr": 0.5,
+        "exposed_before_px": 1000,
+        "exposed_after_px": None,
+        "exposure_change_pct": None,
+        "pushes": [
+            {
+                "index": 0,
+                "plan": 2,
+                "target": 7,
+                "status": "running",
+                "rail_position_m": 0.4,
+                "start_world_m": [0.1, 0.2, 0.0],
+                "end_world_m": [0.2, 0.2, 0.0],
+                "direction_deg": 90,
+                "executed": [],
+            }
+        ],
+        "stage_seconds": {"prepare": 3},
+    },
+    "events": [{"time": "2026-12-01T12:00:01.000Z", "kind": "note", "message": "m", "n": 1}],
+}
+
+
+def test_an_old_run_opens_and_keeps_everything_it_does_not_change(tmp_path):
+    folder = tmp_path / OLD_RECORD["run_id"]
+    folder.mkdir()
+    (folder / RUN_FILE).write_text(json.dumps(OLD_RECORD, indent=1) + "\n")
+    run = RunStore.open(folder)
+    assert run.status == "running" and run.status is _runstore.RunStatus.RUNNING
+    model = _runstore.RunRecord.model_validate(run.record)
+    assert model.schema_version == 1 and model.transitions[0].from_state == "IDLE"
+    assert model.results.pushes[0].plan == 2 and model.stages["prepare"].white_lines == 100
+    run.finish(_runstore.RunStatus.INTERRUPTED, "the daemon stopped while the cycle ran")
+    written = read(run)
+    assert written["status"] == "interrupted"  # the enum is written as its string
+    changed = {k for k in OLD_RECORD if written[k] != OLD_RECORD[k]}
+    assert changed == {"status", "cause", "updated"}
+    assert written["results"]["auc_roc"] == 1 and isinstance(written["results"]["auc_roc"], int)
+
+
+@pytest.mark.parametrize(
+    ("change", "where"),
+    [
+        (lambda r: r["stages"]["prepare"].pop("started"), "stages.prepare.started"),
+        (lambda r: r["stages"]["push"].update(status="paused"), "stages.push.status"),
+        (lambda r: r.update(status="done"), "status"),
+        (lambda r: r["transitions"][0].pop("from"), "transitions.0.from"),
+        (lambda r: r.update(created="yesterday"), "created"),
+        (lambda r: r["results"].update(pushes={"index": 0}), "results.pushes"),
+        (lambda r: r.update(scenario={"name": "x"}), "scenario.seed"),
+        (lambda r: r.update(stages=[]), "stages"),
+    ],
+    ids=lambda v: v if isinstance(v, str) else "",
+)
+def test_a_run_json_that_does_not_validate_is_a_run_store_error_naming_the_field(
+    tmp_path, change, where
+):
+    record = json.loads(json.dumps(OLD_RECORD))
+    change(record)
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / RUN_FILE).write_text(json.dumps(record))
+    with pytest.raises(RunStoreError, match="not a valid run record") as caught:
+        RunStore.open(folder)
+    assert where in str(caught.value)
+    (summary,) = _runstore.list_runs(tmp_path)
+    assert summary.error is not None and where in summary.error
+
+
+def test_the_record_model_has_the_keys_create_writes(tmp_path):
+    fields = {f.alias or name for name, f in _runstore.RunRecord.model_fields.items()}
+    assert fields == SCHEMA_KEYS
+    run = RunStore.create(tmp_path, label="t", config={})
+    _runstore.RunRecord.model_validate(read(run))

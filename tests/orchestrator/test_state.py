@@ -93,3 +93,39 @@ def test_a_failing_listener_does_not_block_a_transition():
     m = StateMachine([broken, seen.append])
     m.transition(S.PREPARING, "start")
     assert m.state is S.PREPARING and seen[0].new is S.PREPARING
+
+
+def test_one_stage_table_gives_every_list_of_stages():
+    from clutterscope.orchestrator import _report, _stages
+    from clutterscope.orchestrator._state import STAGE_NAMES, STAGE_TABLE
+
+    assert _stages.STAGES == STAGE_NAMES == tuple(STAGE_STATES)
+    assert list(_stages.STAGE_FUNCTIONS) == list(STAGE_NAMES)
+    assert all(
+        _stages.STAGE_FUNCTIONS[s.name] is getattr(_stages, s.coroutine) for s in STAGE_TABLE
+    )
+    assert ORDER == [s.state for s in STAGE_TABLE] and set(ORDER) == WORKING_STATES
+    # The report judges every stage but itself from the files, in the table's order.
+    assert [name for name, _, _ in _report.STAGES] == [n for n in STAGE_NAMES if n != "report"]
+    folders = {s.name: s.folder for s in STAGE_TABLE}
+    assert all(folder in (None, folders[name]) for name, folder, _ in _report.STAGES)
+
+
+def test_run_statuses_and_cycle_ends_are_strings():
+    import json
+
+    from clutterscope.orchestrator._status import (
+        CYCLE_END_EVENTS,
+        FINAL_STATUSES,
+        CycleEnd,
+        RunStatus,
+    )
+
+    assert RunStatus.SUCCEEDED == "succeeded" and json.dumps([RunStatus.FAILED]) == '["failed"]'
+    assert FINAL_STATUSES == {"succeeded", "failed", "stopped", "interrupted"}
+    assert CYCLE_END_EVENTS == {"cycle.succeeded", "cycle.failed", "cycle.stopped"}
+    assert "cycle.stopped" in CYCLE_END_EVENTS
+    assert CycleEnd.of(RunStatus.STOPPED) is CycleEnd.STOPPED
+    assert CycleEnd.FAILED.status is RunStatus.FAILED
+    with pytest.raises(ValueError):
+        CycleEnd.of(RunStatus.INTERRUPTED)
