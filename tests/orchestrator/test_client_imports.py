@@ -50,3 +50,11 @@ def test_config_validate_imports_no_heavy_library():
     code, modules = imported_by("config", "validate", str(deploy))
     assert code == 0
     assert not modules & set(HEAVY), sorted(modules & set(HEAVY))
+
+
+def test_the_package_names_its_public_api_and_loads_it_on_first_use():
+    import clutterscope.orchestrator as orchestrator
+
+    assert set(orchestrator.__all__) == set(orchestrator._HOME)
+    for name in orchestrator.__all__:
+        assert getattr(orchestrator, name).__name__ == name
