@@ -328,20 +328,6 @@ class SimulatedCell:
         """
         return self._worker(work)
 
-    def load_scenario(self, scenario: str, seed: int) -> None:
-        """Replace the pile with a freshly settled one of `scenario` and `seed`.
-
-        The devices keep their state (the arm where it is, the rail homed or not, the lamp
-        warm): this is putting a new pile on the table, not a new cell. Call it with the
-        devices idle. It runs on the cell's world thread, after any job already asked for,
-        and blocks until the pile has settled (about a second): call it from a worker thread
-        (`asyncio.to_thread`), not from the event loop.
-
-        Raises:
-            KeyError: Unknown scenario.
-        """
-        self._worker.run_sync(lambda: self._load(scenario, seed))
-
     async def reset(self, scenario: str, seed: int) -> None:
         """Start over: a fresh pile of `scenario` and `seed`, and the cell as it was made.
 

@@ -12,6 +12,16 @@ from buses import free_port
 from clutterscope.orchestrator._config import DaemonConfig, ZenohSettings, default_config
 from clutterscope.orchestrator._daemon import Daemon
 
+SHORT_CYCLE = {
+    "detector": "rx",
+    "pushes": 1,
+    "passes": 1,
+    "rescan": "tof",
+    "scan_speed": 0.05,
+    "reference_lines": 20,
+}
+"""Settings of a short full cycle: rx, one pass at 5 cm/s, one push, a ToF-only rescan."""
+
 
 def daemon_config(runs: Path, port: int | None = None, *overrides: str) -> DaemonConfig:
     port = port or free_port()

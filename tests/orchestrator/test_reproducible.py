@@ -16,28 +16,19 @@ from typing import Any
 
 import pytest
 from buses import free_port
+from daemons import SHORT_CYCLE, daemon_config
 
 from clutterscope.orchestrator._client import DaemonClient
-from clutterscope.orchestrator._config import ZenohSettings, default_config, zenoh_config
+from clutterscope.orchestrator._config import ZenohSettings, zenoh_config
 from clutterscope.orchestrator._daemon import serving_daemon
 
 pytestmark = pytest.mark.slow
-
-SHORT = {
-    "detector": "rx",
-    "pushes": 1,
-    "passes": 1,
-    "rescan": "tof",
-    "scan_speed": 0.05,
-    "reference_lines": 20,
-}
 
 
 @asynccontextmanager
 async def daemon_and_client(runs: Path) -> AsyncIterator[DaemonClient]:
     port = free_port()
-    config = default_config().with_overrides([f"run_store.path={runs}"])
-    config = config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
+    config = daemon_config(runs, port)
     client_config = zenoh_config(ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"]))
     async with (
         serving_daemon(config),
@@ -53,7 +44,8 @@ async def run_cycle(
     events = client.events()
     try:
         await asyncio.sleep(0.1)  # the subscription reaches the daemon before the start
-        reply = await client.call("start", {"scenario": scenario, "seed": 0, "settings": SHORT})
+        start = {"scenario": scenario, "seed": 0, "settings": SHORT_CYCLE}
+        reply = await client.call("start", start)
         aborted = False
         async for event in events:
             if event.get("run_id") not in (None, reply["run_id"]):

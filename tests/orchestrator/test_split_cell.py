@@ -21,6 +21,7 @@ from typing import Any
 import pytest
 import zenoh
 from buses import free_port
+from daemons import SHORT_CYCLE
 
 from clutterscope.orchestrator._client import DaemonClient
 from clutterscope.orchestrator._config import load_config, zenoh_config
@@ -29,14 +30,6 @@ pytestmark = pytest.mark.slow
 
 KINDS = ("lamp", "rail", "pushbroom", "tof", "arm")
 CLI = [sys.executable, "-m", "clutterscope.orchestrator.cli"]
-FAST = {
-    "detector": "rx",
-    "pushes": 1,
-    "passes": 1,
-    "rescan": "tof",
-    "scan_speed": 0.05,
-    "reference_lines": 20,
-}
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +186,7 @@ async def wait_for_state(client: DaemonClient, states: set[str], within: float) 
 async def run_cycle(client: DaemonClient) -> dict:
     events = client.events()
     await asyncio.sleep(0.2)
-    started = await client.call("start", {"settings": FAST})
+    started = await client.call("start", {"settings": SHORT_CYCLE})
     await asyncio.wait_for(client.follow_cycle(started["run_id"], events), 600)
     events.close()
     return (await client.call("run", {"run_id": started["run_id"]}))["record"]
@@ -222,7 +215,7 @@ async def test_killing_the_pushbroom_mid_scan_faults_the_cycle_and_reset_recover
     try:
         events = client.events()
         await asyncio.sleep(0.2)
-        started = await client.call("start", {"settings": {**FAST, "scan_speed": 0.02}})
+        started = await client.call("start", {"settings": {**SHORT_CYCLE, "scan_speed": 0.02}})
         run_path = Path(started["path"])
         while not (run_path / "scan" / "pass_0.hdr").exists():  # noqa: ASYNC110
             await asyncio.sleep(0.05)
@@ -256,7 +249,7 @@ async def test_a_restarted_daemon_finds_the_running_nodes_and_reports_the_interr
 ):
     processes.daemon()
     client = await connect(cell_yaml)
-    started = await client.call("start", {"settings": {**FAST, "scan_speed": 0.02}})
+    started = await client.call("start", {"settings": {**SHORT_CYCLE, "scan_speed": 0.02}})
     await wait_for_state(client, {"SCANNING"}, 120)
     await client.__aexit__(None, None, None)
     processes.kill("daemon")
