@@ -27,12 +27,12 @@ HEAVY = ("torch", "pybullet", "pinocchio", "sklearn", "skimage", "cv2", "prosail
 BAR_SECONDS = 1.5
 
 CLIENT_IMPORTS = (
-    "import clutterscope.orchestrator.cli, clutterscope.orchestrator.cli_cycle, "
-    "clutterscope.orchestrator._client, clutterscope.orchestrator._config"
+    "import clutterscope.orchestrator.cli, clutterscope.orchestrator.cli._cycle, "
+    "clutterscope.orchestrator.bus._client, clutterscope.orchestrator.config._config"
 )
 DAEMON_IMPORTS = (
-    "import clutterscope.orchestrator._daemon as d, clutterscope.plugins as p; "
-    "from clutterscope.orchestrator._config import default_config; "
+    "import clutterscope.orchestrator.daemon._daemon as d, clutterscope.plugins as p; "
+    "from clutterscope.orchestrator.config._config import default_config; "
     "d._import_stage_modules(p.load_registry(), default_config().cycle)"
 )
 

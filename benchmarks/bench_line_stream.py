@@ -21,7 +21,7 @@ Then the checks of the written pass: the ENVI file, opened with spectral, holds 
 equal to those sent, in order, and the camera's sequence numbers are consecutive.
 
 Both processes raise glibc's mmap and trim thresholds as `clutterscope daemon` and
-`clutterscope driver serve` do (`clutterscope.orchestrator._memory.tune_allocator`); --untuned
+`clutterscope driver serve` do (`clutterscope.orchestrator.common.tune_allocator`); --untuned
 keeps glibc's defaults, for the comparison. --profile DIR writes cProfile statistics of both
 processes.
 
@@ -59,12 +59,12 @@ from clutterscope.drivers import (
     SimClock,
 )
 from clutterscope.drivers.mock import MockPushbroom
-from clutterscope.orchestrator._bus import Bus, Request
-from clutterscope.orchestrator._memory import tune_allocator
-from clutterscope.orchestrator._nodes import DriverNode
-from clutterscope.orchestrator._proxies import PushbroomProxy
-from clutterscope.orchestrator._runstore import EnviLineWriter, RunStore
-from clutterscope.orchestrator._wire import decode_line, encode_line
+from clutterscope.orchestrator.bus._nodes import DriverNode
+from clutterscope.orchestrator.bus._proxies import PushbroomProxy
+from clutterscope.orchestrator.bus._session import Bus, Request
+from clutterscope.orchestrator.bus._wire import decode_line, encode_line
+from clutterscope.orchestrator.common._memory import tune_allocator
+from clutterscope.orchestrator.runs._store import EnviLineWriter, RunStore
 
 CELL = "bench"
 CAMERA_RATE = 16.7  # lines/s: the 60 ms exposure of MockPushbroomConfig, as the issue rounds it

@@ -13,14 +13,18 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from ._client import DaemonClient
-    from ._config import DaemonConfig, default_config, load_config, zenoh_config
-    from ._daemon import Daemon, serving_daemon
-    from ._errors import BusError, UserError
-    from ._evaluate import CycleOutcome, ScenarioSummary, evaluate_scenarios, summarise
-    from ._runstore import RunRecord, RunStore, RunStoreError, RunSummary, list_runs
-    from ._settings import CycleSettings
-    from ._status import CycleEnd, RunStatus
+    from .bus import DaemonClient
+    from .common import BusError, CycleEnd, RunStatus, UserError
+    from .config import CycleSettings, DaemonConfig, default_config, load_config, zenoh_config
+    from .daemon import (
+        CycleOutcome,
+        Daemon,
+        ScenarioSummary,
+        evaluate_scenarios,
+        serving_daemon,
+        summarise,
+    )
+    from .runs import RunRecord, RunStore, RunStoreError, RunSummary, list_runs
 
 __all__ = [
     "BusError",
@@ -47,27 +51,27 @@ __all__ = [
 ]
 
 _HOME = {
-    "DaemonClient": "_client",
-    "DaemonConfig": "_config",
-    "default_config": "_config",
-    "load_config": "_config",
-    "zenoh_config": "_config",
-    "Daemon": "_daemon",
-    "serving_daemon": "_daemon",
-    "BusError": "_errors",
-    "UserError": "_errors",
-    "CycleOutcome": "_evaluate",
-    "ScenarioSummary": "_evaluate",
-    "evaluate_scenarios": "_evaluate",
-    "summarise": "_evaluate",
-    "RunRecord": "_runstore",
-    "RunStore": "_runstore",
-    "RunStoreError": "_runstore",
-    "RunSummary": "_runstore",
-    "list_runs": "_runstore",
-    "CycleSettings": "_settings",
-    "CycleEnd": "_status",
-    "RunStatus": "_status",
+    "DaemonClient": "bus",
+    "DaemonConfig": "config",
+    "default_config": "config",
+    "load_config": "config",
+    "zenoh_config": "config",
+    "Daemon": "daemon",
+    "serving_daemon": "daemon",
+    "BusError": "common",
+    "UserError": "common",
+    "CycleOutcome": "daemon",
+    "ScenarioSummary": "daemon",
+    "evaluate_scenarios": "daemon",
+    "summarise": "daemon",
+    "RunRecord": "runs",
+    "RunStore": "runs",
+    "RunStoreError": "runs",
+    "RunSummary": "runs",
+    "list_runs": "runs",
+    "CycleSettings": "config",
+    "CycleEnd": "common",
+    "RunStatus": "common",
 }
 
 

@@ -22,9 +22,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from clutterscope.orchestrator._config import ZenohSettings, zenoh_config
-from clutterscope.orchestrator._errors import UserError
-from clutterscope.orchestrator._router import open_router, router_config, run_router
+from clutterscope.orchestrator.bus._router import open_router, router_config, run_router
+from clutterscope.orchestrator.common._errors import UserError
+from clutterscope.orchestrator.config._config import ZenohSettings, zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"

@@ -22,10 +22,10 @@ from clutterscope.drivers import (
 from clutterscope.drivers.mock import (
     SimulatedCell,
 )
-from clutterscope.orchestrator._bus import Bus, Request, RpcError
-from clutterscope.orchestrator._errors import NoResponder, RemoteError, RequestTimeout
-from clutterscope.orchestrator._nodes import DriverNode
-from clutterscope.orchestrator._proxies import PROXIES
+from clutterscope.orchestrator.bus._nodes import DriverNode
+from clutterscope.orchestrator.bus._proxies import PROXIES
+from clutterscope.orchestrator.bus._session import Bus, Request, RpcError
+from clutterscope.orchestrator.common._errors import NoResponder, RemoteError, RequestTimeout
 
 
 @pytest.fixture

@@ -13,7 +13,9 @@ import pytest
 import yaml
 import zenoh
 
-from clutterscope.orchestrator._config import (
+from clutterscope.orchestrator.cli import main
+from clutterscope.orchestrator.common._errors import UserError
+from clutterscope.orchestrator.config._config import (
     DRIVER_KINDS,
     DaemonConfig,
     SafetyConfig,
@@ -23,9 +25,7 @@ from clutterscope.orchestrator._config import (
     load_driver_node_config,
     zenoh_config,
 )
-from clutterscope.orchestrator._errors import UserError
-from clutterscope.orchestrator._settings import CycleSettings, SettingsError, merged_settings
-from clutterscope.orchestrator.cli import main
+from clutterscope.orchestrator.config._settings import CycleSettings, SettingsError, merged_settings
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"

@@ -26,10 +26,10 @@ from clutterscope.drivers.mock import (
     MockRail,
     MockTof,
 )
-from clutterscope.orchestrator._cycle import CycleRunner, CycleSpec, Interlock
-from clutterscope.orchestrator._errors import TransitionError
-from clutterscope.orchestrator._stages import STAGES, CellDrivers, CycleContext, CycleSettings
-from clutterscope.orchestrator._state import STAGE_STATES, CycleState
+from clutterscope.orchestrator.common._errors import TransitionError
+from clutterscope.orchestrator.common._state import STAGE_STATES, CycleState
+from clutterscope.orchestrator.cycle._runner import CycleRunner, CycleSpec, Interlock
+from clutterscope.orchestrator.cycle._stages import STAGES, CellDrivers, CycleContext, CycleSettings
 from clutterscope.plugins import load_registry
 
 S = CycleState

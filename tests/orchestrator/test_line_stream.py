@@ -13,10 +13,10 @@ from buses import free_port, loopback
 
 from clutterscope.drivers import LINE_BANDS, LINE_PIXELS, SimClock
 from clutterscope.drivers.mock import MockPushbroom
-from clutterscope.orchestrator._bus import Bus
-from clutterscope.orchestrator._nodes import DriverNode
-from clutterscope.orchestrator._proxies import PushbroomProxy
-from clutterscope.orchestrator._runstore import EnviLineWriter, RunStore
+from clutterscope.orchestrator.bus._nodes import DriverNode
+from clutterscope.orchestrator.bus._proxies import PushbroomProxy
+from clutterscope.orchestrator.bus._session import Bus
+from clutterscope.orchestrator.runs._store import EnviLineWriter, RunStore
 
 LINES = 200
 SEED = 7

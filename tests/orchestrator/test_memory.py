@@ -17,7 +17,7 @@ _SCRIPT = textwrap.dedent(
     """
     import json
     from pathlib import Path
-    from clutterscope.orchestrator._memory import release_free_memory, tune_allocator
+    from clutterscope.orchestrator.common._memory import release_free_memory, tune_allocator
 
     def rss_mib():
         for line in Path("/proc/self/status").read_text().splitlines():
@@ -59,8 +59,8 @@ _WORKER_SCRIPT = textwrap.dedent(
     """
     import ctypes, json, os, tempfile, threading
     from pathlib import Path
-    import clutterscope.orchestrator._daemon  # what the daemon imports (numpy, torch, zenoh)
-    from clutterscope.orchestrator._memory import release_free_memory, tune_allocator
+    import clutterscope.orchestrator.daemon._daemon  # what the daemon imports (numpy, torch, zenoh)
+    from clutterscope.orchestrator.common._memory import release_free_memory, tune_allocator
 
     libc = ctypes.CDLL("libc.so.6")
     libc.malloc.restype = ctypes.c_void_p

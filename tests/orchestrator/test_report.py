@@ -14,11 +14,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clutterscope.orchestrator._errors import UserError
-from clutterscope.orchestrator._offline import detect
-from clutterscope.orchestrator._plan import plan_scene
-from clutterscope.orchestrator._register import register
-from clutterscope.orchestrator._report import _pass_maps, stage_statuses, write_report
+from clutterscope.orchestrator.common._errors import UserError
+from clutterscope.orchestrator.runs._report import _pass_maps, stage_statuses, write_report
+from clutterscope.orchestrator.services._detect import detect
+from clutterscope.orchestrator.services._plan import plan_scene
+from clutterscope.orchestrator.services._register import register
 from clutterscope.perception import open_scan, select_passes
 from clutterscope.plugins import load_registry
 from clutterscope.sim import PassPlan, write_scan

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import spectral.io.envi as envi
 
-from clutterscope.orchestrator import _runstore
-from clutterscope.orchestrator._runstore import (
+from clutterscope.orchestrator.runs import _store as _runstore
+from clutterscope.orchestrator.runs._store import (
     RUN_FILE,
     EnviLineWriter,
     RunStore,

@@ -17,17 +17,8 @@ import pytest
 from clutterscope.detectors import Scene, load_scene, save_scene
 from clutterscope.drivers import DriverCommandError, FaultConfig
 from clutterscope.drivers.mock import SimulatedCell
-from clutterscope.orchestrator import _stages
-from clutterscope.orchestrator._offline import detect as detect_scene
-from clutterscope.orchestrator._plan import cell_model_for, load_trajectories
-from clutterscope.orchestrator._runstore import (
-    RUN_FILE,
-    EnviLineWriter,
-    RunStore,
-    WriterOverflowError,
-    list_runs,
-)
-from clutterscope.orchestrator._stages import (
+from clutterscope.orchestrator.cycle import _stages
+from clutterscope.orchestrator.cycle._stages import (
     STAGE_FUNCTIONS,
     STAGES,
     CellDrivers,
@@ -39,7 +30,16 @@ from clutterscope.orchestrator._stages import (
     pass_plans,
     run_stage,
 )
-from clutterscope.orchestrator._truth import PassTruthSource, SimulatedTruth, TruthSource
+from clutterscope.orchestrator.cycle._truth import PassTruthSource, SimulatedTruth, TruthSource
+from clutterscope.orchestrator.runs._store import (
+    RUN_FILE,
+    EnviLineWriter,
+    RunStore,
+    WriterOverflowError,
+    list_runs,
+)
+from clutterscope.orchestrator.services._detect import detect as detect_scene
+from clutterscope.orchestrator.services._plan import cell_model_for, load_trajectories
 from clutterscope.perception import open_envi, open_scan
 from clutterscope.planners import (
     PlanStatus,

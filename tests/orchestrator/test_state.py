@@ -6,8 +6,8 @@ import itertools
 
 import pytest
 
-from clutterscope.orchestrator._errors import TransitionError
-from clutterscope.orchestrator._state import (
+from clutterscope.orchestrator.common._errors import TransitionError
+from clutterscope.orchestrator.common._state import (
     STAGE_STATES,
     TRANSITIONS,
     WORKING_STATES,
@@ -96,8 +96,9 @@ def test_a_failing_listener_does_not_block_a_transition():
 
 
 def test_one_stage_table_gives_every_list_of_stages():
-    from clutterscope.orchestrator import _report, _stages
-    from clutterscope.orchestrator._state import STAGE_NAMES, STAGE_TABLE
+    from clutterscope.orchestrator.common._state import STAGE_NAMES, STAGE_TABLE
+    from clutterscope.orchestrator.cycle import _stages
+    from clutterscope.orchestrator.runs import _report
 
     assert _stages.STAGES == STAGE_NAMES == tuple(STAGE_STATES)
     assert list(_stages.STAGE_FUNCTIONS) == list(STAGE_NAMES)
@@ -114,7 +115,7 @@ def test_one_stage_table_gives_every_list_of_stages():
 def test_run_statuses_and_cycle_ends_are_strings():
     import json
 
-    from clutterscope.orchestrator._status import (
+    from clutterscope.orchestrator.common._status import (
         CYCLE_END_EVENTS,
         FINAL_STATUSES,
         CycleEnd,

@@ -7,7 +7,7 @@ import logging
 
 import pytest
 
-from clutterscope.orchestrator._tasks import TaskSet
+from clutterscope.orchestrator.bus._tasks import TaskSet
 
 
 async def test_a_failed_task_is_logged_with_its_name_and_traceback(caplog):
@@ -16,7 +16,7 @@ async def test_a_failed_task_is_logged_with_its_name_and_traceback(caplog):
     async def fail() -> None:
         raise ValueError("boom")
 
-    with caplog.at_level(logging.ERROR, logger="clutterscope.orchestrator._tasks"):
+    with caplog.at_level(logging.ERROR, logger="clutterscope.orchestrator.bus._tasks"):
         task = tasks.spawn(fail(), name="failing-task")
         await asyncio.gather(task, return_exceptions=True)
         await asyncio.sleep(0)  # the done callback

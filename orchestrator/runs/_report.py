@@ -52,8 +52,8 @@ from clutterscope.perception import (
     tof_world_points,
 )
 
-from ._errors import UserError
-from ._figures import (
+from ..common import UserError
+from ..services import (
     save_before_after,
     save_heatmap,
     save_image_panels,
@@ -64,7 +64,7 @@ from ._figures import (
     save_timeline,
     save_tof_frame,
 )
-from ._state import STAGE_TABLE, CycleState
+from ..common import STAGE_TABLE, CycleState
 
 __all__ = ["FIGURES_DIR", "REPORT_NAME", "STAGES", "StageStatus", "stage_statuses", "write_report"]
 

@@ -16,10 +16,9 @@ from typing import Any, Self
 
 import zenoh
 
-from ._bus import Bus, Subscription
-from ._errors import NoResponder, RemoteError, RequestTimeout, UserError
+from ..common import CYCLE_END_EVENTS, NoResponder, RemoteError, RequestTimeout, UserError
 from ._keys import ORCHESTRATOR
-from ._status import CYCLE_END_EVENTS
+from ._session import Bus, Subscription
 
 __all__ = ["CYCLE_END_EVENTS", "DaemonClient"]
 

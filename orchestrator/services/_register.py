@@ -25,8 +25,8 @@ from clutterscope.perception import (
     register_scan,
 )
 
-from ._errors import UserError
-from ._offline import staged_output
+from ..common import UserError
+from ._detect import staged_output
 
 __all__ = ["RegisterResult", "register"]
 

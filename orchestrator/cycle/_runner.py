@@ -1,7 +1,7 @@
 """The cycle runner: stages under the state machine, with the interruption verbs and the backstop.
 
 One `CycleRunner` per daemon. `start` creates a run and a task that runs the stages of
-`clutterscope.orchestrator._stages` in order, each in its state. The verbs act on it:
+`clutterscope.orchestrator.cycle._stages` in order, each in its state. The verbs act on it:
 
 - `pause` takes effect at the next safe point (between stages, between passes, between
   pushes): the state becomes PAUSED and the task waits; `resume` returns to the paused stage.
@@ -28,11 +28,17 @@ from typing import Any, Literal
 
 from clutterscope.drivers import DriverError, Stoppable
 
-from ._errors import TransitionError
-from ._runstore import RunStore
+from ..common import (
+    STAGE_TABLE,
+    CycleEnd,
+    CycleState,
+    RunStatus,
+    StateMachine,
+    Transition,
+    TransitionError,
+)
+from ..runs import RunStore
 from ._stages import STAGE_FUNCTIONS, CellDrivers, CycleContext, CycleSettings
-from ._state import STAGE_TABLE, CycleState, StateMachine, Transition
-from ._status import CycleEnd, RunStatus
 
 __all__ = ["CycleRunner", "CycleSpec", "Interlock", "LampPolicy"]
 

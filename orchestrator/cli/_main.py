@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from ._errors import UserError
+from ..common import UserError
 
 __all__ = ["main"]
 
@@ -156,7 +156,7 @@ def _build_parser() -> argparse.ArgumentParser:
     register.add_argument("--json", action="store_true", help="print one JSON object")
     register.set_defaults(handler=_cmd_register)
 
-    from .cli_cycle import add_commands
+    from ._cycle import add_commands
 
     add_commands(commands)
     return parser
@@ -236,7 +236,7 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
 def _cmd_detect(args: argparse.Namespace) -> int:
     from clutterscope.plugins import load_registry
 
-    from ._offline import detect, parse_params
+    from ..services import detect, parse_params
 
     params = parse_params(args.param)
     out = args.out or Path(f"detect-{args.path.stem or 'scene'}-{args.detector}")
@@ -264,7 +264,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.scenarios is not None:
-        from .cli_cycle import evaluate_scenarios_command
+        from ._cycle import evaluate_scenarios_command
 
         return evaluate_scenarios_command(args)
     if not args.sources:
@@ -276,7 +276,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     from clutterscope.plugins import load_registry
 
-    from ._offline import evaluate, parse_params
+    from ..services import evaluate, parse_params
 
     params = parse_params(args.param)
     registry = load_registry()
@@ -330,7 +330,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 def _cmd_plan(args: argparse.Namespace) -> int:
     from clutterscope.plugins import load_registry
 
-    from ._plan import plan_scene
+    from ..services import plan_scene
 
     if args.targets < 1:
         raise UserError(f"--targets must be at least 1, got {args.targets}")
@@ -372,7 +372,7 @@ def _cmd_sim_scenarios(args: argparse.Namespace) -> int:
 def _cmd_sim_scan(args: argparse.Namespace) -> int:
     from clutterscope.sim import list_scenarios, write_scan
 
-    from ._offline import staged_output
+    from ..services import staged_output
 
     names = [name for name, _ in list_scenarios()]
     if args.scenario not in names:
@@ -409,7 +409,7 @@ def _cmd_sim_scan(args: argparse.Namespace) -> int:
 
 
 def _cmd_register(args: argparse.Namespace) -> int:
-    from ._register import register
+    from ..services import register
 
     if not args.scan_dir.is_dir():
         raise UserError(f"{args.scan_dir}: not a scan folder (no such directory)")

@@ -30,13 +30,11 @@ import zenoh
 from clutterscope.drivers import LampState, Lifecycle
 from clutterscope.plugins import PluginError, load_registry
 
-from ._bus import Bus
-from ._config import DaemonConfig, zenoh_config
-from ._errors import UserError
-from ._nodes import DriverNode
+from ..bus import Bus, DriverNode, TaskSet
+from ..common import UserError
+from ..config import DaemonConfig, zenoh_config
+from ..cycle import SimulatedTruth
 from ._simnode import serve_truth, simulated_cell
-from ._tasks import TaskSet
-from ._truth import SimulatedTruth
 
 __all__ = ["BusFollower", "serve_driver"]
 

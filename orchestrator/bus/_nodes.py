@@ -7,7 +7,7 @@ A node enters its device, declares the liveliness token
 acquire answer at once with a job id and report on ``<name>/events`` as
 ``<kind>.<operation>.started|completed|failed``; ``rpc/job`` answers a job's status by id.
 Acquired data goes out on ``<name>/data/lines`` (pushbroom) and ``<name>/data/frames`` (ToF)
-as `clutterscope.orchestrator._wire` frames, reliably.
+as `clutterscope.orchestrator.bus._wire` frames, reliably.
 
 Every request is validated (a pydantic model per verb, unknown fields refused) before it
 reaches the device, so a malformed or hostile request gets an error reply and changes nothing.
@@ -40,7 +40,7 @@ from clutterscope.drivers import (
     Tof,
 )
 
-from ._bus import Bus, Request, RpcError, RpcHandler, Served, dumps
+from ._session import Bus, Request, RpcError, RpcHandler, Served, dumps
 from ._tasks import TaskSet
 from ._wire import encode_frame, encode_line
 

@@ -73,7 +73,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 
 from clutterscope.core import raw_header
 
-from ._status import FINAL_STATUSES, RunStatus
+from ..common import FINAL_STATUSES, RunStatus
 
 __all__ = [
     "FINAL_STATUSES",

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import zenoh
 
-from ._config import _zenoh_message, read_zenoh_file
-from ._errors import UserError
+from ..common import UserError
+from ..config import read_zenoh_file, zenoh_message
 
 __all__ = ["open_router", "router_config", "run_router"]
 
@@ -47,7 +47,7 @@ def router_config(config_path: Path, *, listen: Sequence[str] | None = None) -> 
         try:
             config.insert_json5("listen/endpoints", json.dumps(list(listen)))
         except zenoh.ZError as exc:
-            raise UserError(f"bad listen endpoints {list(listen)}: {_zenoh_message(exc)}") from None
+            raise UserError(f"bad listen endpoints {list(listen)}: {zenoh_message(exc)}") from None
     if not json.loads(config.get_json("transport/auth/usrpwd/dictionary_file")):
         logger.warning("%s has no usrpwd dictionary_file: any client may connect", config_path)
     if not json.loads(config.get_json("access_control/enabled")):
@@ -71,7 +71,7 @@ def open_router(config_path: Path, *, listen: Sequence[str] | None = None) -> ze
         session = zenoh.open(config)
     except zenoh.ZError as exc:
         raise UserError(
-            f"cannot start the Zenoh router from {config_path}: {_zenoh_message(exc)}"
+            f"cannot start the Zenoh router from {config_path}: {zenoh_message(exc)}"
         ) from None
     logger.info(
         "Zenoh router %s up, listening on %s",

@@ -35,7 +35,7 @@ from typing import Any, Generic, Protocol, Self, TypeVar
 import numpy as np
 import zenoh
 
-from ._errors import NoResponder, RemoteError, RequestTimeout
+from ..common import NoResponder, RemoteError, RequestTimeout
 from ._tasks import TaskSet
 
 __all__ = [

@@ -22,8 +22,7 @@ from collections.abc import Awaitable, Callable, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
-from ._errors import UserError
-from ._status import CYCLE_END_EVENTS, RunStatus
+from ..common import CYCLE_END_EVENTS, RunStatus, UserError
 
 __all__ = ["add_commands"]
 
@@ -163,8 +162,8 @@ def _run(main: Callable[[], Coroutine[Any, Any, T]]) -> T:
 
 
 def _client(args: argparse.Namespace) -> Any:
-    from ._client import DaemonClient
-    from ._config import ZenohSettings, load_config, zenoh_config
+    from ..bus import DaemonClient
+    from ..config import ZenohSettings, load_config, zenoh_config
 
     cell = args.cell
     endpoints = args.connect
@@ -206,7 +205,7 @@ def _print_json(document: Any) -> None:
 
 
 def _load_daemon_config(path: Path | None, overrides: list[str]) -> Any:
-    from ._config import default_config, load_config
+    from ..config import default_config, load_config
 
     config = load_config(path) if path is not None else default_config()
     return config.with_overrides(overrides)
@@ -221,8 +220,8 @@ async def _until_signalled(serve: Callable[[asyncio.Event], Awaitable[None]]) ->
 
 
 def _cmd_daemon(args: argparse.Namespace) -> int:
-    from ._daemon import Daemon
-    from ._memory import tune_allocator
+    from ..common import tune_allocator
+    from ..daemon import Daemon
 
     tune_allocator()
     config = _load_daemon_config(args.config, args.set)
@@ -237,9 +236,9 @@ def _cmd_daemon(args: argparse.Namespace) -> int:
 
 
 def _cmd_driver_serve(args: argparse.Namespace) -> int:
-    from ._config import load_config
-    from ._driver_serve import serve_driver
-    from ._memory import tune_allocator
+    from ..common import tune_allocator
+    from ..config import load_config
+    from ..daemon import serve_driver
 
     tune_allocator()
     config = load_config(args.config)
@@ -248,7 +247,7 @@ def _cmd_driver_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_router(args: argparse.Namespace) -> int:
-    from ._router import run_router
+    from ..bus import run_router
 
     _run(lambda: _until_signalled(lambda stop: run_router(args.config, stop=stop)))
     return 0
@@ -294,7 +293,7 @@ class _StageProgress:
     """A rich progress display of the stages while a cycle runs (stderr)."""
 
     def __init__(self, enabled: bool) -> None:
-        from ._state import STAGE_NAMES
+        from ..common import STAGE_NAMES
 
         self.enabled = enabled
         self.stages = STAGE_NAMES
@@ -515,10 +514,10 @@ def _cmd_runs_show(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     """The main job: a daemon on the embedded simulated cell, one cycle through its client."""
-    from ._client import DaemonClient
-    from ._config import ZenohSettings, default_config, zenoh_config
-    from ._daemon import serving_daemon
-    from ._memory import tune_allocator
+    from ..bus import DaemonClient
+    from ..common import tune_allocator
+    from ..config import ZenohSettings, default_config, zenoh_config
+    from ..daemon import serving_daemon
 
     tune_allocator()
     port = _free_port()
@@ -570,9 +569,9 @@ def evaluate_scenarios_command(args: argparse.Namespace) -> int:
 
     from clutterscope.sim import list_scenarios
 
-    from ._evaluate import evaluate_scenarios, summarise
-    from ._memory import tune_allocator
-    from ._offline import parse_params
+    from ..common import tune_allocator
+    from ..daemon import evaluate_scenarios, summarise
+    from ..services import parse_params
 
     known = [name for name, _ in list_scenarios()]
     names = known if args.scenarios == "all" else [n.strip() for n in args.scenarios.split(",")]
@@ -637,7 +636,7 @@ def _print_tables(summaries: list[Any], settings: dict[str, Any], *, ablation: b
     from rich.console import Console
     from rich.table import Table
 
-    from ._evaluate import PAPER_TABLE_1, PAPER_TABLE_2
+    from ..daemon import PAPER_TABLE_1, PAPER_TABLE_2
 
     def ms(summary: Any, name: str, spec: str) -> str:
         mean, spread = summary.stat(name)

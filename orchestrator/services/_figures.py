@@ -41,7 +41,7 @@ def save_heatmap(
     """
     import matplotlib
 
-    plt = _pyplot()
+    plt = pyplot()
     finite = scores[np.isfinite(scores)]
     low, high = np.percentile(finite, [1.0, 99.5]) if finite.size else (0.0, 1.0)
     height, width = scores.shape
@@ -71,7 +71,7 @@ def save_stage_figures(
     as boundaries on the colour image, `kmeans_labels` and other integer maps as categories,
     boolean masks in black and white. Other arrays are drawn with a colour scale.
     """
-    plt = _pyplot()
+    plt = pyplot()
     from skimage.segmentation import mark_boundaries
 
     written: dict[str, Path] = {}
@@ -107,7 +107,7 @@ def save_stage_figures(
 
 def save_priorities(priorities: Priorities, rgb: npt.NDArray[np.uint8], folder: Path) -> Path:
     """The superpixel priority map over the colour image, the chosen targets outlined."""
-    plt = _pyplot()
+    plt = pyplot()
     figure, axes = plt.subplots(figsize=(6.5, 5.0), dpi=110)
     axes.imshow(rgb)
     image = priorities.priority_image()
@@ -129,7 +129,7 @@ def save_priorities(priorities: Priorities, rgb: npt.NDArray[np.uint8], folder: 
     return path
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -151,7 +151,7 @@ def _stretch(array: npt.NDArray[np.floating]) -> npt.NDArray[np.float64]:
 
 def save_plans(plans: Sequence[PushPlan], rgb: npt.NDArray[np.uint8], path: Path) -> Path:
     """Push plans on the colour image: every candidate ray faint, the chosen push strong."""
-    plt = _pyplot()
+    plt = pyplot()
     figure, axes = plt.subplots(figsize=(6.5, 5.5), dpi=110)
     axes.imshow(rgb)
     for rank, plan in enumerate(plans, start=1):
@@ -177,7 +177,7 @@ def save_plans(plans: Sequence[PushPlan], rgb: npt.NDArray[np.uint8], path: Path
     return path
 
 
-# --- figures of the run report (orchestrator/_report.py) ---------------------------------
+# --- figures of the run report (orchestrator/runs/_report.py) ---------------------------------
 
 
 def save_tof_frame(
@@ -186,7 +186,7 @@ def save_tof_frame(
     """The ToF camera's RGB image and, when known, its depth map (0 = no return, grey)."""
     import matplotlib
 
-    plt = _pyplot()
+    plt = pyplot()
     panels = 1 if depth is None else 2
     figure, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.6), dpi=110, squeeze=False)
     axes[0, 0].imshow(rgb)
@@ -209,7 +209,7 @@ def save_image_panels(
     panels: Sequence[tuple[str, npt.NDArray[Any]]], path: Path, *, columns: int = 3
 ) -> Path:
     """Images side by side (RGB uint8 or float in 0..1), each with its title."""
-    plt = _pyplot()
+    plt = pyplot()
     if not panels:
         raise ValueError("no images to draw")
     columns = max(1, min(columns, len(panels)))
@@ -256,7 +256,7 @@ def save_registration(
     import matplotlib
     from matplotlib.lines import Line2D
 
-    plt = _pyplot()
+    plt = pyplot()
     panels = 1 if errors is None else 2
     figure, axes = plt.subplots(1, panels, figsize=(6.0 * panels, 5.2), dpi=110, squeeze=False)
     ax = axes[0, 0]
@@ -330,7 +330,7 @@ def save_push_overview(
     """
     from matplotlib.lines import Line2D
 
-    plt = _pyplot()
+    plt = pyplot()
     figure, axes = plt.subplots(figsize=(7.5, 6.4), dpi=110)
     axes.imshow(rgb)
     height, width = rgb.shape[:2]
@@ -412,7 +412,7 @@ def save_before_after(
     masks: tuple[npt.NDArray[np.bool_] | None, npt.NDArray[np.bool_] | None] = (None, None),
 ) -> Path:
     """Two images side by side, the visible anomaly (ground truth) outlined where known."""
-    plt = _pyplot()
+    plt = pyplot()
     aspect = before.shape[0] / max(before.shape[1], 1)
     figure, axes = plt.subplots(1, 2, figsize=(10.0, 5.0 * aspect + 0.6), dpi=110)
     for ax, image, title, mask in zip(axes, (before, after), titles, masks, strict=True):
@@ -445,7 +445,7 @@ def save_roc_pr(scores: npt.NDArray[np.floating], truth: npt.NDArray[np.bool_], 
     y_true, y_score = truth[scored], scores[scored]
     fpr, tpr, _ = roc_curve(y_true, y_score)
     precision, recall, _ = precision_recall_curve(y_true, y_score)
-    plt = _pyplot()
+    plt = pyplot()
     figure, (roc_ax, pr_ax) = plt.subplots(1, 2, figsize=(10.0, 4.4), dpi=110)
     roc_ax.plot(fpr, tpr, color="tab:blue", linewidth=1.6,
                 label=f"AUC ROC = {metrics.auc_roc:.4f}")  # fmt: skip
@@ -487,7 +487,7 @@ def save_timeline(spans: Sequence[tuple[str, float, float]], path: Path) -> Path
     """
     import matplotlib
 
-    plt = _pyplot()
+    plt = pyplot()
     if not spans:
         raise ValueError("no state spans to draw")
     states = list(dict.fromkeys(state for state, _, _ in spans))

@@ -35,7 +35,7 @@ from clutterscope.detectors import (
 )
 from clutterscope.plugins import PluginError, PluginRegistry
 
-from ._errors import UserError
+from ..common import UserError
 from ._figures import save_heatmap, save_priorities, save_stage_figures
 
 _T = TypeVar("_T")

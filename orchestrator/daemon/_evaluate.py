@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ._errors import UserError
+from ..common import UserError
 
 __all__ = [
     "PAPER_TABLE_1",
@@ -173,7 +173,7 @@ def _ablation(record: dict[str, Any], run_path: Path, detector: str) -> tuple[fl
     """The detector trained on the whole cube (paper 8.4), scored on this run's scene."""
     from clutterscope.plugins import load_registry
 
-    from ._offline import detect
+    from ..services import detect
 
     scene = run_path / "scene"
     if not (scene / "scene.json").exists():
@@ -213,8 +213,8 @@ async def evaluate_scenarios(
     import socket
     import time
 
-    from ._client import DaemonClient
-    from ._config import ZenohSettings, default_config, zenoh_config
+    from ..bus import DaemonClient
+    from ..config import ZenohSettings, default_config, zenoh_config
     from ._daemon import serving_daemon
 
     with socket.socket() as s:

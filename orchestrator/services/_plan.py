@@ -29,8 +29,8 @@ from clutterscope.planners import (
 )
 from clutterscope.plugins import PluginError, PluginRegistry
 
-from ._errors import UserError
-from ._offline import staged_output
+from ..common import UserError
+from ._detect import staged_output
 
 __all__ = [
     "TRAJECTORIES_NAME",
@@ -151,7 +151,7 @@ def _plan_dict(plan: PushPlan, safe: bool, reasons: tuple[str, ...]) -> dict[str
     }
 
 
-# --- the cycle's planning (orchestrator/_stages.py) ---------------------------------------
+# --- the cycle's planning (orchestrator/cycle/_stages.py) ---------------------------------------
 
 TRAJECTORIES_NAME = "trajectories.npz"
 """File beside plans.json holding each planned push's sampled trajectory."""

@@ -33,20 +33,25 @@ from pydantic import Field
 from clutterscope.drivers import DriverError, Lifecycle
 from clutterscope.plugins import PluginError, PluginRegistry, load_registry
 
-from ._bus import Bus, Request, RpcError, Served, dumps
-from ._config import DRIVER_KINDS, DaemonConfig, zenoh_config
-from ._cycle import CycleRunner, CycleSpec, Interlock
-from ._errors import BusError, TransitionError
-from ._keys import ORCHESTRATOR
-from ._memory import release_free_memory
-from ._nodes import PROTOCOL_VERSION, DriverNode, Params, parse_params
-from ._proxies import PROXIES, DriverProxy
-from ._runstore import RunStore, RunStoreError, list_runs
-from ._settings import SettingsError, merged_settings
+from ..bus import (
+    ORCHESTRATOR,
+    PROTOCOL_VERSION,
+    PROXIES,
+    Bus,
+    DriverNode,
+    DriverProxy,
+    Params,
+    Request,
+    RpcError,
+    Served,
+    dumps,
+    parse_params,
+)
+from ..common import CYCLE_END_EVENTS, BusError, RunStatus, TransitionError, release_free_memory
+from ..config import DRIVER_KINDS, DaemonConfig, SettingsError, merged_settings, zenoh_config
+from ..cycle import CellDrivers, CycleContext, CycleRunner, CycleSpec, Interlock, SimulatedTruth
+from ..runs import RunStore, RunStoreError, list_runs
 from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
-from ._stages import CellDrivers, CycleContext
-from ._status import CYCLE_END_EVENTS, RunStatus
-from ._truth import SimulatedTruth
 
 __all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
 
@@ -85,9 +90,9 @@ def _import_stage_modules(registry: PluginRegistry, cycle: Any) -> None:
     import importlib
     import importlib.util
 
-    from . import _figures
+    from ..services import pyplot
 
-    _figures._pyplot()  # matplotlib with the headless backend the figures use
+    pyplot()  # matplotlib with the headless backend the figures use
     for name in (
         "cv2",
         "scipy.linalg",
@@ -96,7 +101,7 @@ def _import_stage_modules(registry: PluginRegistry, cycle: Any) -> None:
         "sklearn.metrics",
         "spectral.io.envi",
         "yaml",
-        "clutterscope.orchestrator._report",
+        "clutterscope.orchestrator.runs._report",
         "torch",
     ):
         if importlib.util.find_spec(name.split(".")[0]) is not None:

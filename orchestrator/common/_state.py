@@ -17,7 +17,7 @@ Verbs (`start`, `pause`, `resume`, `stop`, `abort`, `estop`, `reset`) are the da
 this module only knows which moves are legal. An illegal one raises `TransitionError`.
 
 `STAGE_TABLE` is the one list of the cycle's stages: each `StageRecord` names the stage, the
-state it runs in, its coroutine in `clutterscope.orchestrator._stages` and the run folder it
+state it runs in, its coroutine in `clutterscope.orchestrator.cycle._stages` and the run folder it
 writes. Everything else that lists stages derives from it: `STAGE_NAMES`, `STAGE_STATES`,
 the working states and their order in the transition table here, `_stages.STAGES` and
 `_stages.STAGE_FUNCTIONS`, the runner's order in `_cycle` and `_report.STAGES`. It lives here,

@@ -44,8 +44,8 @@ from clutterscope.drivers import (
     TofFrame,
 )
 
-from ._bus import Bus, Subscription
-from ._errors import BusError, NoResponder, RemoteError, RequestTimeout
+from ..common import BusError, NoResponder, RemoteError, RequestTimeout
+from ._session import Bus, Subscription
 from ._tasks import TaskSet
 from ._wire import LineFrame, decode_frame, decode_line
 

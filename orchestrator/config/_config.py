@@ -7,7 +7,7 @@ simulated cell; `DaemonConfig.with_overrides(["cycle.pushes=1"])` applies the CL
 Every model rejects unknown keys, and every problem is reported as one line naming its place,
 such as ``deploy/cell.yaml: drivers.lamp.backnd: unknown key``.
 
-The ``cycle:`` section is `CycleSettings` (`clutterscope.orchestrator._settings`), the same
+The ``cycle:`` section is `CycleSettings` (`clutterscope.orchestrator.config._settings`), the same
 model every ``cycle start`` validates its settings with, merged over that section: every
 setting of a cycle can be set in the file, and a file this module accepts is one a start
 accepts (the detector and planner names are looked up in the daemon's plugins at the start).
@@ -44,7 +44,7 @@ from pydantic import (
     model_validator,
 )
 
-from ._errors import UserError
+from ..common import UserError
 from ._settings import PLUGIN_NAME, CycleSettings, problems
 from ._settings import StrictModel as _Model
 
@@ -549,12 +549,12 @@ def read_zenoh_file(path: Path) -> zenoh.Config:
     try:
         config = zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
-        raise UserError(f"Zenoh rejects {path}: {_zenoh_message(exc)}") from None
+        raise UserError(f"Zenoh rejects {path}: {zenoh_message(exc)}") from None
     resolve_zenoh_paths(config, path.resolve().parent)
     return config
 
 
-def _zenoh_message(exc: BaseException) -> str:
+def zenoh_message(exc: BaseException) -> str:
     # Zenoh appends the Rust source location ("... at /root/.cargo/...rs:86."); drop it.
     return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc)).strip()
 
@@ -598,5 +598,5 @@ def zenoh_config(
             config.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
             shown = "***" if key.endswith("password") else json.dumps(value)
-            raise UserError(f"Zenoh rejects {key} = {shown}: {_zenoh_message(exc)}") from None
+            raise UserError(f"Zenoh rejects {key} = {shown}: {zenoh_message(exc)}") from None
     return config

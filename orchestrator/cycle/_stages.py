@@ -30,7 +30,7 @@ Order (`STAGES`, from `_state.STAGE_TABLE`), files and what each stage leaves th
    linked in, not registered) or the ToF frame only (``"tof"``); the exposed anomaly pixels
    before and after, from the truth source.
 8. `report`: the summary into run.json's results, and ``report.html`` when
-   `clutterscope.orchestrator._report` is installed.
+   `clutterscope.orchestrator.runs._report` is installed.
 
 The exposure measure (the paper's Table 1; docs/method.md, "Exposure measurement") is the
 count of anomaly pixels in the truth source's mask of the ToF frame the stage captured from
@@ -96,20 +96,17 @@ from clutterscope.perception import (
 from clutterscope.planners import Trajectory
 from clutterscope.plugins import PluginRegistry
 
-from ._errors import UserError
-from ._offline import detect as detect_scene
-from ._offline import staged_output
-from ._plan import cell_model_for, load_trajectories, plan_detected
-from ._register import RECORD_NAME
-from ._runstore import (
+from ..common import STAGE_NAMES, STAGE_TABLE, UserError
+from ..config import CycleSettings
+from ..runs import (
     EnviLineWriter,
     RunStore,
     WriterOverflowError,
     jsonable,
     write_json_atomic,
 )
-from ._settings import CycleSettings
-from ._state import STAGE_NAMES, STAGE_TABLE
+from ..services import RECORD_NAME, cell_model_for, load_trajectories, plan_detected, staged_output
+from ..services import detect as detect_scene
 from ._truth import PassTruthSource, TruthSource
 
 __all__ = [
@@ -767,7 +764,7 @@ async def register(ctx: CycleContext) -> dict[str, Any]:
 
 
 def _register_scan_folder(scan_dir: Path, out_dir: Path, mode: str) -> dict[str, Any]:
-    """`orchestrator._register.register`, keeping the ToF anomaly mask of any scan.
+    """`orchestrator.services._register.register`, keeping the ToF anomaly mask of any scan.
 
     Perception reads a scan's truth only through ``truth/index.json``, which must then map
     every pass to the ToF frame (the costly per-pass truth); a run scanned without it still
@@ -1114,7 +1111,7 @@ async def report(ctx: CycleContext) -> dict[str, Any]:
     writer = _report_writer()
     report_path: str | None = None
     if writer is None:
-        ctx.run.add_event("report.skipped", "no report module (orchestrator/_report.py)")
+        ctx.run.add_event("report.skipped", "no report module (orchestrator/runs/_report.py)")
     else:
         with _operation(ctx, "report.html"):
             written = await asyncio.to_thread(writer, ctx.run.path)
@@ -1126,9 +1123,9 @@ async def report(ctx: CycleContext) -> dict[str, Any]:
 
 
 def _report_writer() -> Callable[[Path], Path] | None:
-    """`orchestrator._report.write_report`, or None while that module is not installed."""
+    """`orchestrator.runs._report.write_report`, or None while that module is not installed."""
     try:
-        from ._report import write_report
+        from ..runs import write_report
     except ImportError as exc:
         if exc.name != f"{__package__}._report":
             raise  # the module exists but something it imports is broken: not ours to hide

@@ -21,15 +21,13 @@ from pydantic import Field
 
 from clutterscope.core import CameraIntrinsics
 
-from ._bus import Bus, Request, RpcError
-from ._keys import SIM_COMPONENT
-from ._nodes import PROTOCOL_VERSION, Params, parse_params
-from ._truth import ToFTruth, TruthSource
+from ..bus import PROTOCOL_VERSION, SIM_COMPONENT, Bus, Params, Request, RpcError, parse_params
+from ..cycle import ToFTruth, TruthSource
 
 if TYPE_CHECKING:
     from clutterscope.drivers.mock import CellFollower, SimulatedCell
 
-    from ._config import SimulationConfig
+    from ..config import SimulationConfig
 
 __all__ = ["SIM_COMPONENT", "BusTruth", "serve_truth", "simulated_cell"]
 

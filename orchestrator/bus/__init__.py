@@ -1,0 +1,73 @@
+"""Eclipse Zenoh: everything that crosses the bus.
+
+The session, the wire format of lines and frames, the key names, the driver nodes that serve a
+device, the proxies that command one, the daemon's client and the router.
+
+The names load on first use (PEP 562): the light client imports `DaemonClient` without the
+driver nodes and proxies, which import the driver layer (and pinocchio with it).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ._client import DaemonClient
+    from ._keys import ORCHESTRATOR, SIM_COMPONENT
+    from ._nodes import PROTOCOL_VERSION, DriverNode, Params, parse_params
+    from ._proxies import PROXIES, DriverProxy
+    from ._router import run_router
+    from ._session import Bus, Request, RpcError, Served, dumps
+    from ._tasks import TaskSet
+
+__all__ = [
+    "Bus",
+    "DaemonClient",
+    "DriverNode",
+    "DriverProxy",
+    "ORCHESTRATOR",
+    "PROTOCOL_VERSION",
+    "PROXIES",
+    "Params",
+    "Request",
+    "RpcError",
+    "SIM_COMPONENT",
+    "Served",
+    "TaskSet",
+    "dumps",
+    "parse_params",
+    "run_router",
+]
+
+_HOME = {
+    "Bus": "_session",
+    "DaemonClient": "_client",
+    "DriverNode": "_nodes",
+    "DriverProxy": "_proxies",
+    "ORCHESTRATOR": "_keys",
+    "PROTOCOL_VERSION": "_nodes",
+    "PROXIES": "_proxies",
+    "Params": "_nodes",
+    "Request": "_session",
+    "RpcError": "_session",
+    "SIM_COMPONENT": "_keys",
+    "Served": "_session",
+    "TaskSet": "_tasks",
+    "dumps": "_session",
+    "parse_params": "_nodes",
+    "run_router": "_router",
+}
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOME.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{home}"), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
