@@ -22,7 +22,7 @@ import numpy as np
 
 from clutterscope.detectors import CameraIntrinsics, Scene, Target
 from clutterscope.drivers.mock import CellGeometry
-from clutterscope.orchestrator.services._plan import simulated_cell_model
+from clutterscope.orchestrator.services import simulated_cell_model
 from clutterscope.planners import RadialPushPlanner
 
 PAPER_SECONDS_PER_TARGET = 7.0

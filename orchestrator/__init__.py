@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from .bus import DaemonClient
-    from .common import BusError, CycleEnd, RunStatus, UserError
+    from .cli import UserError
+    from .common import BusError, CycleEnd, InputError, RunStatus
     from .config import CycleSettings, DaemonConfig, default_config, load_config, zenoh_config
     from .daemon import (
         CycleOutcome,
@@ -40,6 +41,7 @@ __all__ = [
     "RunStoreError",
     "RunSummary",
     "ScenarioSummary",
+    "InputError",
     "UserError",
     "default_config",
     "evaluate_scenarios",
@@ -59,7 +61,8 @@ _HOME = {
     "Daemon": "daemon",
     "serving_daemon": "daemon",
     "BusError": "common",
-    "UserError": "common",
+    "InputError": "common",
+    "UserError": "cli",
     "CycleOutcome": "daemon",
     "ScenarioSummary": "daemon",
     "evaluate_scenarios": "daemon",

@@ -92,6 +92,7 @@ class RegisteredScene:
         maps: Per pass, where every ToF pixel falls in it.
         errors: (H, W) float32 reprojection error against ground truth, px (NaN where not
             valid or no truth), or None without ground truth.
+        footprints: Per pass, (H, W) bool ToF pixels that land inside it.
     """
 
     scene: Scene
@@ -100,6 +101,7 @@ class RegisteredScene:
     selection: npt.NDArray[np.int8]
     maps: list[PassMap] = field(repr=False)
     errors: F32 | None = None
+    footprints: list[npt.NDArray[np.bool_]] = field(default_factory=list, repr=False)
 
 
 def register_scan(
@@ -162,8 +164,9 @@ def register_scan(
             scan, greys, pitch, params, n_features or 1000, warns
         )
     sizes = [(p.raw.lines, p.raw.samples) for p in scan.passes]
-    for k, m in enumerate(maps):
-        if not (m.covered(*sizes[k]) & usable[k]).any():
+    footprints = [m.covered(*sizes[k]) for k, m in enumerate(maps)]
+    for k in range(len(maps)):
+        if not (footprints[k] & usable[k]).any():
             _warn(warns, f"{scan.passes[k].raw.header}: the pass covers no ToF pixel; skipped")
             passes_record[k]["skipped"] = True
     choice = select_passes(maps, sizes, scan.line_camera.cx, usable)
@@ -208,7 +211,7 @@ def register_scan(
             record["reprojection_error_px"] = reprojection_statistics(errors, valid, gt)
         seconds["evaluate"] = time.perf_counter() - t0
     record["seconds"] = {k: round(v, 3) for k, v in seconds.items()}
-    return RegisteredScene(scene, truth, record, choice, maps, errors)
+    return RegisteredScene(scene, truth, record, choice, maps, errors, footprints)
 
 
 def _warn(warns: list[str], message: str) -> None:

@@ -6,6 +6,7 @@ planned, out. `check_plan` independently checks a plan against a `SafetyEnvelope
 """
 
 from ._kinematics import ArmKinematics, CellModel, IkSolution, dh_frames
+from ._protocol import Planner
 from ._radial import PlanStatus, PushPlan, RadialPushPlanner, height_map, swept_volumes
 from ._safety import SafetyEnvelope, SafetyVerdict, check_plan
 from ._trajectory import LINE_STEP, Segment, Trajectory
@@ -16,6 +17,7 @@ __all__ = [
     "CellModel",
     "IkSolution",
     "PlanStatus",
+    "Planner",
     "PushPlan",
     "RadialPushPlanner",
     "SafetyEnvelope",

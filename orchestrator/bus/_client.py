@@ -16,7 +16,7 @@ from typing import Any, Self
 
 import zenoh
 
-from ..common import CYCLE_END_EVENTS, NoResponder, RemoteError, RequestTimeout, UserError
+from ..common import CYCLE_END_EVENTS, InputError, NoResponder, RemoteError, RequestTimeout
 from ._keys import ORCHESTRATOR
 from ._session import Bus, Subscription
 
@@ -44,7 +44,7 @@ class DaemonClient:
             await self.bus.get_value(self.bus.key(ORCHESTRATOR, "health"), timeout=self.timeout)
         except NoResponder:
             await self.bus.__aexit__(None, None, None)
-            raise UserError(
+            raise InputError(
                 f"no daemon answers for cell {self.cell!r} "
                 "(is it running, and is --connect / --cell right?)"
             ) from None
@@ -63,20 +63,20 @@ class DaemonClient:
         await self.bus.__aexit__(exc_type, exc, tb)
 
     async def call(self, verb: str, params: dict[str, Any] | None = None) -> Any:
-        """Send one verb; errors become `UserError` with the daemon's own message.
+        """Send one verb; errors become `InputError` with the daemon's own message.
 
         Raises:
-            UserError: The daemon refused (its message and code), did not answer in time,
+            InputError: The daemon refused (its message and code), did not answer in time,
                 or access control refused the request.
         """
         try:
             return await self.bus.request(ORCHESTRATOR, verb, params or {}, timeout=self.timeout)
         except RemoteError as exc:
-            raise UserError(f"{verb}: {exc.args[0]} [{exc.code}]") from None
+            raise InputError(f"{verb}: {exc.args[0]} [{exc.code}]") from None
         except RequestTimeout:
-            raise UserError(f"{verb}: the daemon did not answer within {self.timeout} s") from None
+            raise InputError(f"{verb}: the daemon did not answer within {self.timeout} s") from None
         except NoResponder:
-            raise UserError(
+            raise InputError(
                 f"{verb}: no reply although the daemon is up: you are not permitted to "
                 "send it (access control), or it is not a daemon verb"
             ) from None
@@ -103,7 +103,7 @@ class DaemonClient:
             on_event(event)
             if event.get("event") in CYCLE_END_EVENTS and event.get("run_id") == run_id:
                 return event
-        raise UserError("the event stream ended before the cycle did")
+        raise InputError("the event stream ended before the cycle did")
 
     async def watch(self) -> AsyncIterator[dict[str, Any]]:
         """Every event until cancelled."""

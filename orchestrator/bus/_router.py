@@ -17,7 +17,7 @@ from pathlib import Path
 
 import zenoh
 
-from ..common import UserError
+from ..common import InputError
 from ..config import read_zenoh_file, zenoh_message
 
 __all__ = ["open_router", "router_config", "run_router"]
@@ -36,18 +36,18 @@ def router_config(config_path: Path, *, listen: Sequence[str] | None = None) -> 
         The config, relative file paths made absolute against the file's folder.
 
     Raises:
-        UserError: The file is missing, Zenoh rejects it, its mode is not router, or an
+        InputError: The file is missing, Zenoh rejects it, its mode is not router, or an
             endpoint in `listen` is malformed.
     """
     config = read_zenoh_file(config_path)
     mode = json.loads(config.get_json("mode"))
     if mode != "router":
-        raise UserError(f'{config_path} sets mode {mode!r}: a router config says mode: "router"')
+        raise InputError(f'{config_path} sets mode {mode!r}: a router config says mode: "router"')
     if listen is not None:
         try:
             config.insert_json5("listen/endpoints", json.dumps(list(listen)))
         except zenoh.ZError as exc:
-            raise UserError(f"bad listen endpoints {list(listen)}: {zenoh_message(exc)}") from None
+            raise InputError(f"bad listen endpoints {list(listen)}: {zenoh_message(exc)}") from None
     if not json.loads(config.get_json("transport/auth/usrpwd/dictionary_file")):
         logger.warning("%s has no usrpwd dictionary_file: any client may connect", config_path)
     if not json.loads(config.get_json("access_control/enabled")):
@@ -63,14 +63,14 @@ def open_router(config_path: Path, *, listen: Sequence[str] | None = None) -> ze
         listen: Endpoints that replace the file's ``listen/endpoints``.
 
     Raises:
-        UserError: As `router_config`, or the session cannot start (a port in use, a TLS file
+        InputError: As `router_config`, or the session cannot start (a port in use, a TLS file
             missing or unreadable).
     """
     config = router_config(config_path, listen=listen)
     try:
         session = zenoh.open(config)
     except zenoh.ZError as exc:
-        raise UserError(
+        raise InputError(
             f"cannot start the Zenoh router from {config_path}: {zenoh_message(exc)}"
         ) from None
     logger.info(
@@ -95,7 +95,7 @@ async def run_router(
         listen: Endpoints that replace the file's ``listen/endpoints``.
 
     Raises:
-        UserError: As `open_router`.
+        InputError: As `open_router`.
     """
     session = await asyncio.to_thread(open_router, config_path, listen=listen)
     try:

@@ -1,5 +1,6 @@
 """The `clutterscope` command line (`main`); the client commands import only what they use."""
 
+from ._errors import UserError
 from ._main import main
 
-__all__ = ["main"]
+__all__ = ["UserError", "main"]

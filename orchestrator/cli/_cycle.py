@@ -22,7 +22,8 @@ from collections.abc import Awaitable, Callable, Coroutine
 from pathlib import Path
 from typing import Any, TypeVar
 
-from ..common import CYCLE_END_EVENTS, RunStatus, UserError
+from ..common import CYCLE_END_EVENTS, RunStatus
+from ._errors import UserError
 
 __all__ = ["add_commands"]
 

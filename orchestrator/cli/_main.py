@@ -1,8 +1,9 @@
 """The `clutterscope` command line.
 
-Every command is a function `_cmd_<name>(args) -> int`. Bad input is a `UserError`: one line
-on stderr (`clutterscope: error: ...`) and exit status 2, never a traceback. Progress goes to
-stderr (rich), results to stdout, `--json` results as exactly one JSON document on stdout.
+Every command is a function `_cmd_<name>(args) -> int`. Bad input is an `InputError` (a
+`UserError` when the CLI finds it itself): one line on stderr (`clutterscope: error: ...`)
+and exit status 2, never a traceback. Progress goes to stderr (rich), results to stdout,
+`--json` results as exactly one JSON document on stdout.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from ..common import UserError
+from ..common import InputError
+from ._errors import UserError
 
 __all__ = ["main"]
 
@@ -45,7 +47,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         return handler(args)
-    except UserError as exc:
+    except InputError as exc:  # UserError too: bad input, whoever found it
         print(f"clutterscope: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
@@ -236,13 +238,13 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
 def _cmd_detect(args: argparse.Namespace) -> int:
     from clutterscope.plugins import load_registry
 
-    from ..services import detect, parse_params
+    from ..services import detect_file, parse_params
 
     params = parse_params(args.param)
     out = args.out or Path(f"detect-{args.path.stem or 'scene'}-{args.detector}")
     registry = load_registry()
     with _status(f"{args.detector} on {args.path}", enabled=not args.json):
-        result = detect(
+        result = detect_file(
             registry,
             args.path,
             detector=args.detector,
@@ -328,18 +330,23 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
+    from clutterscope.planners import SafetyEnvelope
     from clutterscope.plugins import load_registry
 
-    from ..services import plan_scene
+    from ..services import build_planner, load_detection, plan, save_planning, simulated_cell_model
 
     if args.targets < 1:
         raise UserError(f"--targets must be at least 1, got {args.targets}")
     out = args.out or args.path / "plans"
+    planner = build_planner(load_registry(), args.planner, {})
     with _status(f"planning pushes for {args.path}", enabled=not args.json):
-        result = plan_scene(
-            load_registry(), args.path, planner=args.planner, targets=args.targets, out_dir=out
+        loaded, detection = load_detection(args.path, targets=args.targets)
+        cell = simulated_cell_model()
+        result = plan(
+            loaded.scene, detection, planner, cell, SafetyEnvelope(cell), name=args.planner
         )
-    document = result.to_dict()
+        save_planning(result, loaded.scene, out, scene_path=loaded.path)
+    document = result.to_dict(scene=loaded.path, out=out)
     if args.json:
         _print_json(document)
         return EXIT_OK
@@ -409,17 +416,20 @@ def _cmd_sim_scan(args: argparse.Namespace) -> int:
 
 
 def _cmd_register(args: argparse.Namespace) -> int:
-    from ..services import register
+    from ..services import register, save_registered
 
     if not args.scan_dir.is_dir():
         raise UserError(f"{args.scan_dir}: not a scan folder (no such directory)")
     out = args.out or args.scan_dir / "registered"
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: --out must be a directory")
     with _status(f"registering {args.scan_dir} ({args.mode})", enabled=not args.json):
-        result = register(args.scan_dir, out, mode=args.mode)
+        registered = register(args.scan_dir, mode=args.mode)
+        save_registered(registered, out)
+    record = registered.record
     if args.json:
-        _print_json(result.to_dict())
+        _print_json({"out": str(out), **record})
         return EXIT_OK
-    record = result.record
     height, width, bands = record["shape"]
     print(f"{record['scene']}: {height} x {width} x {bands}, mode {record['mode']}, "
           f"{record['valid_fraction']:.1%} of the ToF frame valid")  # fmt: skip
@@ -431,7 +441,7 @@ def _cmd_register(args: argparse.Namespace) -> int:
         print(f"reprojection error: median {error['median']:.3f} px, p95 {error['p95']:.3f} px")
     for warning in record["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)
-    print(f"scene folder: {result.out_dir}")
+    print(f"scene folder: {out}")
     return EXIT_OK
 
 

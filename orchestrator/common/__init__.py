@@ -6,11 +6,11 @@ memory tuning. Light: no Zenoh, no numpy.
 
 from ._errors import (
     BusError,
+    InputError,
     NoResponder,
     RemoteError,
     RequestTimeout,
     TransitionError,
-    UserError,
 )
 from ._memory import (
     release_free_memory,
@@ -45,7 +45,7 @@ __all__ = [
     "StateMachine",
     "Transition",
     "TransitionError",
-    "UserError",
+    "InputError",
     "release_free_memory",
     "tune_allocator",
 ]

@@ -2,7 +2,8 @@
 
 ```
 clutterscope.core.ClutterscopeError
-├── UserError              bad input the user can fix: the CLI prints one line, exits 2
+├── InputError             bad input the caller can fix (a path, a name, a parameter, a file)
+│   └── UserError          the same, raised by the CLI itself (cli/): one line, exit status 2
 ├── BusError               a request over Zenoh did not get a good answer
 │   ├── NoResponder        nobody answered: not running, or not permitted (ACL)
 │   ├── RequestTimeout     a responder exists but did not answer in time (also TimeoutError)
@@ -20,13 +21,18 @@ __all__ = [
     "NoResponder",
     "RemoteError",
     "RequestTimeout",
+    "InputError",
     "TransitionError",
-    "UserError",
 ]
 
 
-class UserError(ClutterscopeError):
-    """Bad input (a path, a name, a parameter): reported as one line, exit status 2."""
+class InputError(ClutterscopeError):
+    """Bad input the caller can fix: a path, a name, a parameter, a file's content.
+
+    What the library functions raise (the configuration, the stage services, the report, the
+    client): the CLI prints it as one line and exits 2, the daemon fails the stage with it or
+    answers ``bad_request``.
+    """
 
 
 class BusError(ClutterscopeError):

@@ -44,7 +44,7 @@ from pydantic import (
     model_validator,
 )
 
-from ..common import UserError
+from ..common import InputError
 from ._settings import PLUGIN_NAME, CycleSettings, problems
 from ._settings import StrictModel as _Model
 
@@ -186,7 +186,7 @@ class ZenohSettings(_Model):
             The password, or None when no credentials are configured.
 
         Raises:
-            UserError: `password_env` names a variable that is unset or empty.
+            InputError: `password_env` names a variable that is unset or empty.
         """
         if self.password is not None:
             return self.password.get_secret_value()
@@ -194,7 +194,7 @@ class ZenohSettings(_Model):
             return None
         value = (os.environ if environ is None else environ).get(self.password_env)
         if not value:
-            raise UserError(
+            raise InputError(
                 f"the Zenoh password is read from ${self.password_env}, which is not set"
             )
         return value
@@ -229,10 +229,10 @@ class DriversConfig(_Model):
         """The entry of one device kind.
 
         Raises:
-            UserError: `kind` is not a device kind.
+            InputError: `kind` is not a device kind.
         """
         if kind not in DRIVER_KINDS:
-            raise UserError(f"unknown driver kind {kind!r}; choose from {', '.join(DRIVER_KINDS)}")
+            raise InputError(f"unknown driver kind {kind!r}; choose from {', '.join(DRIVER_KINDS)}")
         entry: DriverEntry = getattr(self, kind)
         return entry
 
@@ -337,7 +337,7 @@ class DaemonConfig(_Model):
             The validated new configuration.
 
         Raises:
-            UserError: A malformed item, an unknown key or a bad value, one line per problem.
+            InputError: A malformed item, an unknown key or a bad value, one line per problem.
         """
         items = list(overrides)
         if not items:
@@ -351,19 +351,19 @@ class DaemonConfig(_Model):
             key, sep, text = item.partition("=")
             parts = key.strip().split(".")
             if not sep or not all(parts):
-                raise UserError(f"--set {item!r}: expected key=value, e.g. cycle.pushes=1")
+                raise InputError(f"--set {item!r}: expected key=value, e.g. cycle.pushes=1")
             try:
                 value = _parse_yaml(text)
             except yaml.YAMLError as exc:
                 # The key only: the value may be a password.
-                raise UserError(f"--set {key}: not a YAML value: {_yaml_problem(exc)}") from None
+                raise InputError(f"--set {key}: not a YAML value: {_yaml_problem(exc)}") from None
             node: dict[str, Any] = data
             shape: Any = full
             for depth, part in enumerate(parts[:-1]):
                 known = shape.get(part) if isinstance(shape, dict) else None
                 if known is not None and not isinstance(known, dict):
                     where = ".".join(parts[: depth + 1])
-                    raise UserError(f"--set {key}: {where} is a value, not a section")
+                    raise InputError(f"--set {key}: {where} is a value, not a section")
                 child = node.get(part)
                 if not isinstance(child, dict):
                     child = node[part] = {}
@@ -375,11 +375,11 @@ class DaemonConfig(_Model):
         """The configuration of the remote node that serves one device kind.
 
         Raises:
-            UserError: `kind` is not a device kind, or its driver is embedded in the daemon.
+            InputError: `kind` is not a device kind, or its driver is embedded in the daemon.
         """
         entry = self.drivers.entry(kind)
         if entry.node != "remote" or self.node_zenoh is None:
-            raise UserError(
+            raise InputError(
                 f"drivers.{kind}.node is {entry.node!r}: the daemon runs that driver itself; "
                 "set it to remote to serve it from its own process"
             )
@@ -458,7 +458,7 @@ def _validate(model: type[_M], data: Any, source: str, base_dir: Path | None = N
     try:
         return model.model_validate(data, context={"base_dir": base_dir})
     except ValidationError as exc:
-        raise UserError("\n".join(f"{source}: {line}" for line in problems(exc))) from None
+        raise InputError("\n".join(f"{source}: {line}" for line in problems(exc))) from None
 
 
 def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
@@ -472,21 +472,21 @@ def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
         the file's folder.
 
     Raises:
-        UserError: The file cannot be read, is not YAML, or does not validate; the message has
+        InputError: The file cannot be read, is not YAML, or does not validate; the message has
             one line per problem, each starting with the file's name.
     """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise UserError(f"cannot read the configuration {path}: {exc.strerror or exc}") from None
+        raise InputError(f"cannot read the configuration {path}: {exc.strerror or exc}") from None
     try:
         data = _parse_yaml(text)
     except yaml.YAMLError as exc:
-        raise UserError(f"{path}: not valid YAML: {_yaml_problem(exc)}") from None
+        raise InputError(f"{path}: not valid YAML: {_yaml_problem(exc)}") from None
     if not isinstance(data, dict):
         found = "nothing" if data is None else type(data).__name__
-        raise UserError(
+        raise InputError(
             f"{path}: expected a mapping of settings (cell:, drivers:, ...), got {found}"
         )
     return _validate(DaemonConfig, data, str(path), path.resolve().parent)
@@ -501,7 +501,7 @@ def load_driver_node_config(path: str | os.PathLike[str], kind: str) -> DriverNo
         kind: The device kind the node serves.
 
     Raises:
-        UserError: As `load_config`, or the kind is unknown or its driver is embedded.
+        InputError: As `load_config`, or the kind is unknown or its driver is embedded.
     """
     return load_config(path).driver_node(kind)
 
@@ -542,14 +542,14 @@ def read_zenoh_file(path: Path) -> zenoh.Config:
     """Read a Zenoh JSON5 file, with its relative file paths resolved against its folder.
 
     Raises:
-        UserError: The file is missing or Zenoh rejects it.
+        InputError: The file is missing or Zenoh rejects it.
     """
     if not path.is_file():
-        raise UserError(f"Zenoh config file {path} does not exist")
+        raise InputError(f"Zenoh config file {path} does not exist")
     try:
         config = zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
-        raise UserError(f"Zenoh rejects {path}: {zenoh_message(exc)}") from None
+        raise InputError(f"Zenoh rejects {path}: {zenoh_message(exc)}") from None
     resolve_zenoh_paths(config, path.resolve().parent)
     return config
 
@@ -576,7 +576,7 @@ def zenoh_config(
         A config ready for `zenoh.open`.
 
     Raises:
-        UserError: The config file is missing or invalid, the password variable is unset, or
+        InputError: The config file is missing or invalid, the password variable is unset, or
             Zenoh rejects a value.
     """
     config = (
@@ -598,5 +598,5 @@ def zenoh_config(
             config.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
             shown = "***" if key.endswith("password") else json.dumps(value)
-            raise UserError(f"Zenoh rejects {key} = {shown}: {zenoh_message(exc)}") from None
+            raise InputError(f"Zenoh rejects {key} = {shown}: {zenoh_message(exc)}") from None
     return config

@@ -31,7 +31,7 @@ from clutterscope.drivers import LampState, Lifecycle
 from clutterscope.plugins import PluginError, load_registry
 
 from ..bus import Bus, DriverNode, TaskSet
-from ..common import UserError
+from ..common import InputError
 from ..config import DaemonConfig, zenoh_config
 from ..cycle import SimulatedTruth
 from ._simnode import serve_truth, simulated_cell
@@ -134,7 +134,7 @@ async def serve_driver(
     """Serve the `kind` device of `config` until `stop` is set.
 
     Raises:
-        UserError: The kind is not a remote driver in `config`, the backend is unknown, or a
+        InputError: The kind is not a remote driver in `config`, the backend is unknown, or a
             mock node is asked to run on virtual time.
     """
     node_config = config.driver_node(kind)
@@ -147,7 +147,7 @@ async def serve_driver(
         if backend == "mock":
             sim = node_config.simulation
             if sim.time_scale <= 0:
-                raise UserError(
+                raise InputError(
                     "a mock driver in its own process runs on wall-clock time shared with the "
                     "other nodes: set simulation.time_scale above 0 (e.g. 1 or 5)"
                 )
@@ -166,7 +166,7 @@ async def serve_driver(
             try:
                 cls = load_registry().driver(kind, backend)
             except PluginError as exc:
-                raise UserError(f"drivers.{kind}: {exc}") from None
+                raise InputError(f"drivers.{kind}: {exc}") from None
             device = cls(**entry.params)
             await stack.enter_async_context(DriverNode(bus, kind, device, backend=backend))
         logger.info("serving %s (%s) for cell %r", kind, backend, node_config.cell)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..common import UserError
+from ..common import InputError
 
 __all__ = [
     "PAPER_TABLE_1",
@@ -173,14 +173,14 @@ def _ablation(record: dict[str, Any], run_path: Path, detector: str) -> tuple[fl
     """The detector trained on the whole cube (paper 8.4), scored on this run's scene."""
     from clutterscope.plugins import load_registry
 
-    from ..services import detect
+    from ..services import detect_file
 
     scene = run_path / "scene"
     if not (scene / "scene.json").exists():
         return None, None
     params = dict(record.get("config", {}).get("cycle", {}).get("detector_params", {}))
     params["training"] = "all"
-    result = detect(load_registry(), scene, detector=detector, params=params, out_dir=None)
+    result = detect_file(load_registry(), scene, detector=detector, params=params, out_dir=None)
     return result.auc_roc, result.auc_pr
 
 
@@ -209,7 +209,7 @@ async def evaluate_scenarios(
         One outcome per cycle, in order.
     """
     if repeats < 1:
-        raise UserError("--repeats must be at least 1")
+        raise InputError("--repeats must be at least 1")
     import socket
     import time
 
@@ -223,7 +223,7 @@ async def evaluate_scenarios(
     config = default_config().with_overrides([f"run_store.path={runs}"])
     config = config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
     if ablation and settings.get("detector", "kmeans-ae") != "kmeans-ae":
-        raise UserError("--ablation compares kmeans-ae with and without its first stage")
+        raise InputError("--ablation compares kmeans-ae with and without its first stage")
     outcomes: list[CycleOutcome] = []
     async with serving_daemon(config):
         client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])

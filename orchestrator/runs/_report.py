@@ -38,7 +38,6 @@ import numpy.typing as npt
 from clutterscope.core import SCAN_FILES, SCENE_FILES, SCENE_MANIFEST, read_scene_manifest
 from clutterscope.detectors import SceneError, load_truth, prioritise
 from clutterscope.perception import (
-    NO_PASS,
     Calibration,
     PassMap,
     PerceptionError,
@@ -48,12 +47,12 @@ from clutterscope.perception import (
     occlusion_mask,
     open_scan,
     select_passes,
-    tof_uv_errors,
     tof_world_points,
 )
 
-from ..common import UserError
+from ..common import STAGE_TABLE, CycleState, InputError
 from ..services import (
+    RegistrationMaps,
     save_before_after,
     save_heatmap,
     save_image_panels,
@@ -64,7 +63,6 @@ from ..services import (
     save_timeline,
     save_tof_frame,
 )
-from ..common import STAGE_TABLE, CycleState
 
 __all__ = ["FIGURES_DIR", "REPORT_NAME", "STAGES", "StageStatus", "stage_statuses", "write_report"]
 
@@ -187,35 +185,37 @@ def _nothing_to_push(run_dir: Path) -> bool:
     )
 
 
-def write_report(run_dir: Path) -> Path:
+def write_report(run_dir: Path, *, registration: RegistrationMaps | None = None) -> Path:
     """Write ``report.html`` and its figures (in ``report/``) for a run folder.
 
     Args:
         run_dir: ``runs/<run-id>/`` with its run.json; any stage folder may be missing.
+        registration: The register stage's pass maps, when the caller has them in memory;
+            else they are read from ``scene/registration.npz``.
 
     Returns:
         The path of ``report.html``.
 
     Raises:
-        UserError: If `run_dir` is not a folder, or its run.json is missing or not a JSON
+        InputError: If `run_dir` is not a folder, or its run.json is missing or not a JSON
             object.
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise UserError(f"{run_dir}: not a run folder (no such directory)")
+        raise InputError(f"{run_dir}: not a run folder (no such directory)")
     record_path = run_dir / "run.json"
     try:
         record = json.loads(record_path.read_text())
     except FileNotFoundError as exc:
-        raise UserError(f"{record_path}: no such file; not a run folder") from exc
+        raise InputError(f"{record_path}: no such file; not a run folder") from exc
     except (OSError, ValueError) as exc:
-        raise UserError(f"{record_path}: unreadable run record ({exc})") from exc
+        raise InputError(f"{record_path}: unreadable run record ({exc})") from exc
     if not isinstance(record, dict):
-        raise UserError(f"{record_path}: expected a JSON object")
+        raise InputError(f"{record_path}: expected a JSON object")
 
     staging = Path(tempfile.mkdtemp(prefix=f".{FIGURES_DIR}.", dir=run_dir))
     try:
-        page = _Report(run_dir, record, staging).render()
+        page = _Report(run_dir, record, staging, registration).render()
         for figure in staging.iterdir():
             figure.chmod(_FILE_MODE)
         staging.chmod(_FOLDER_MODE)  # mkdtemp's 0700 would hide the figures from a web server
@@ -239,7 +239,7 @@ def write_report(run_dir: Path) -> Path:
 def _replace_folder(source: Path, target: Path) -> None:
     """Put folder `source` at `target`, replacing whatever folder is there as a whole."""
     if target.exists() and not target.is_dir():
-        raise UserError(f"{target}: exists and is not a folder; cannot write the figures there")
+        raise InputError(f"{target}: exists and is not a folder; cannot write the figures there")
     old = None
     if target.exists():
         old = target.with_name(f".{target.name}.old-{uuid.uuid4().hex[:8]}")
@@ -322,59 +322,30 @@ def _nearest_bands(
     return [int(round(f * (bands - 1))) for f in (0.75, 0.45, 0.15)]
 
 
-def _pass_maps(
-    scan: ScanFolder, record: dict[str, Any] | None
-) -> tuple[list[PassMap], list[npt.NDArray[np.bool_]], list[npt.NDArray[np.bool_]]]:
-    """Where every ToF pixel falls in each pass, as registration placed the passes.
+def _nominal_maps(scan: ScanFolder) -> RegistrationMaps:
+    """Where each pass lands by its measured poses alone: for a run registration never placed.
 
-    The geometric mode's per-pass `PoseCorrection` (or the homography mode's pass-to-ToF
-    homography) is read from the registration record and applied through perception's
-    public model, so the footprints are the registration's own; a pass the record does not
-    describe keeps its nominal geometry.
-
-    Returns:
-        The pass maps, each pass's footprint on the ToF image, and the pixels each pass may
-        supply (not occluded in it).
+    Not a registration (no features, no corrections): the footprints a failed registration
+    started from, which show, for example, a pass that misses the ToF frame.
     """
-    rec_all = record or {}
-    mode = rec_all.get("mode", "geometric")
-    passes = {p.get("pass"): p for p in rec_all.get("passes", []) if isinstance(p, dict)}
     points, depth_ok = tof_world_points(scan.tof_depth, scan.tof_intrinsics, scan.world_T_tof)
     height, width = depth_ok.shape
     maps: list[PassMap] = []
-    footprints: list[npt.NDArray[np.bool_]] = []
     usable: list[npt.NDArray[np.bool_]] = []
     for info in scan.passes:
-        rec = passes.get(info.index, {})
-        lines, samples = info.raw.lines, info.raw.samples
-        homography = rec.get("homography_pass_to_tof")
-        if mode == "homography" and homography is not None:
-            u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
-            pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
-            src = np.linalg.solve(np.asarray(homography, dtype=np.float64), pixels)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                col = (src[0] / src[2]).reshape(height, width).astype(np.float32)
-                line = (src[1] / src[2]).reshape(height, width).astype(np.float32)
-            pmap = PassMap(line, col, None)
-            footprint = pmap.covered(lines, samples)
-            ok = np.ones((height, width), dtype=bool)
-        else:
-            given = rec.get("correction") or {}
-            names = ("rail_offset", "speed_scale", "yaw", "cross_track")
-            correction = PoseCorrection(**{k: float(given[k]) for k in names if k in given})
-            model = PushbroomModel.from_pass(info, scan.line_camera)
-            planes = []
-            for values in model.project(points[depth_ok], correction):
-                plane = np.full((height, width), np.nan, dtype=np.float32)
-                plane[depth_ok] = values
-                planes.append(plane)
-            pmap = PassMap(planes[0], planes[1], planes[2])
-            footprint = pmap.covered(lines, samples) & depth_ok
-            ok = depth_ok & ~occlusion_mask(pmap, lines, samples)
+        model = PushbroomModel.from_pass(info, scan.line_camera)
+        planes = []
+        for values in model.project(points[depth_ok], PoseCorrection()):
+            plane = np.full((height, width), np.nan, dtype=np.float32)
+            plane[depth_ok] = values
+            planes.append(plane)
+        pmap = PassMap(planes[0], planes[1], planes[2])
         maps.append(pmap)
-        footprints.append(footprint)
-        usable.append(ok)
-    return maps, footprints, usable
+        usable.append(depth_ok & ~occlusion_mask(pmap, info.raw.lines, info.raw.samples))
+    sizes = [(p.raw.lines, p.raw.samples) for p in scan.passes]
+    selection = select_passes(maps, sizes, scan.line_camera.cx, usable)
+    footprints = np.array([m.covered(*size) for m, size in zip(maps, sizes, strict=True)])
+    return RegistrationMaps(selection.astype(np.int8), footprints.reshape(-1, height, width), None)
 
 
 # --- HTML helpers -------------------------------------------------------------------------
@@ -475,10 +446,17 @@ def _percent(value: Any) -> str | None:
 class _Report:
     """Builds the page section by section; figures go to `figures` (the staging folder)."""
 
-    def __init__(self, run_dir: Path, record: dict[str, Any], figures: Path) -> None:
+    def __init__(
+        self,
+        run_dir: Path,
+        record: dict[str, Any],
+        figures: Path,
+        registration: RegistrationMaps | None = None,
+    ) -> None:
         self.run_dir = run_dir
         self.record = record
         self.figures = figures
+        self.registration = registration
         self.stages = stage_statuses(run_dir, record)
 
     # -- inputs, each read once and only when a section needs it --
@@ -755,40 +733,30 @@ class _Report:
         parts = []
         if record is None:
             parts.append(_missing("No scene/registration.json: registration did not complete."))
-        if (self.run_dir / "scan" / SCAN_FILES.cameras).is_file():
-            parts.append(self._registration_figure(record))
+        maps = self.registration or RegistrationMaps.load(self.run_dir / "scene")
+        if (
+            maps is None
+            and record is None
+            and (self.run_dir / "scan" / SCAN_FILES.cameras).is_file()
+        ):
+            maps = _nominal_maps(open_scan(self.run_dir / "scan"))
+        if maps is not None and self.rgb is not None:
+            parts.append(self._registration_figure(maps, record))
         else:
-            parts.append(_missing("No scan/cameras.json: the pass footprints cannot be drawn."))
+            parts.append(_missing("No scene/registration.npz: pass footprints not recorded."))
         if record is not None:
             parts.append(_registration_tables(record))
         return "".join(parts)
 
-    def _registration_figure(self, record: dict[str, Any] | None) -> str:
-        scan = open_scan(self.run_dir / "scan")
-        maps, footprints, usable = _pass_maps(scan, record)
-        sizes = [(p.raw.lines, p.raw.samples) for p in scan.passes]
-        selection = select_passes(maps, sizes, scan.line_camera.cx, usable)
-        valid = self._valid_for(selection.shape)
-        if valid is None:
-            valid = selection != NO_PASS
-        errors = None
-        truth = scan.load_truth() if record is not None else None
-        if truth is not None:
-            errors = np.full(selection.shape, np.nan, dtype=np.float32)
-            v, u = np.mgrid[0 : selection.shape[0], 0 : selection.shape[1]].astype(np.float32)
-            for k, m in enumerate(maps):
-                sel = valid & (selection == k)
-                if sel.any():
-                    errors[sel] = tof_uv_errors(
-                        truth.tof_uv[k], m.line[sel], m.col[sel], u[sel], v[sel]
-                    )
-        recorded = {
-            p.get("pass"): p for p in (record or {}).get("passes", []) if isinstance(p, dict)
-        }
+    def _registration_figure(self, maps: RegistrationMaps, record: dict[str, Any] | None) -> str:
+        """Where registration placed each pass: its own maps, not a second registration."""
+        assert self.rgb is not None
+        recorded = [p for p in (record or {}).get("passes", []) if isinstance(p, dict)]
         labels = []
-        for info in scan.passes:
-            rec = recorded.get(info.index, {})
-            label = f"{info.name}: " + ("features" if rec.get("used_features") else "nominal")
+        for k in range(len(maps.footprints)):
+            rec = recorded[k] if k < len(recorded) else {}
+            name = Path(str(rec.get("file") or f"pass_{k}")).stem
+            label = f"{name}: " + ("features" if rec.get("used_features") else "nominal")
             if rec.get("inliers") is not None:
                 label += f", {rec['inliers']} inliers"
             labels.append(label)
@@ -797,24 +765,19 @@ class _Report:
         if isinstance(stats, dict) and "median" in stats:
             title += f"\n(median {_fmt(stats['median'])}, p95 {_fmt(stats.get('p95'))} px)"
         save_registration(
-            scan.tof_rgb,
-            footprints,
-            selection,
+            self.rgb,
+            list(maps.footprints),
+            maps.selection,
             self.figures / "registration.png",
             labels=labels,
-            errors=errors,
+            errors=maps.errors,
             error_title=title,
         )
-        source = (
-            "the corrections in scene/registration.json"
-            if record is not None
-            else "the nominal geometry (there is no registration record)"
-        )
         caption = (
-            f"Where each pass lands on the ToF image, from {source}: each pass's footprint "
-            "outlined, the pixels it supplies tinted in its colour, seams in white"
+            "Where each pass lands on the ToF image, as registration placed it: each pass's "
+            "footprint outlined, the pixels it supplies tinted in its colour, seams in white"
         )
-        if errors is not None:
+        if maps.errors is not None:
             caption += "; right, the reprojection error against the simulator's ground truth"
         return self._img("registration.png", caption + ".")
 

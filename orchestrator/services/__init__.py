@@ -1,20 +1,35 @@
 """Stage services: registration, detection and planning.
 
-Typed in-memory functions that the offline CLI commands and the cycle both call, the
-on-disk records they write and read, and their figures.
+Typed in-memory functions that the offline CLI commands and the cycle both call::
+
+    registered = register(scan_dir)                              # -> RegisteredScene
+    detection = detect(registered.scene, detector, name="rx")    # -> Detection
+    planning = plan(scene, detection, planner, cell, envelope, name="radial-push")
+
+and beside each, the durable record it writes and reads back (`save_registered`,
+`save_detection` / `load_detection`, `save_planning` / `load_planning`), with the figures.
+Bad input raises `InputError`, naming the file or parameter.
 """
 
 from ._detect import (
+    DETECT_RECORD,
+    Detection,
+    DetectResult,
+    EvaluateResult,
+    build_detector,
     detect,
+    detect_file,
     evaluate,
+    load_detection,
     parse_params,
-    staged_output,
+    save_detection,
 )
 from ._figures import (
     pyplot,
     save_before_after,
     save_heatmap,
     save_image_panels,
+    save_plans,
     save_push_overview,
     save_registration,
     save_roc_pr,
@@ -23,35 +38,59 @@ from ._figures import (
     save_tof_frame,
 )
 from ._plan import (
+    PLANS_NAME,
+    TRAJECTORIES_NAME,
+    CheckedPlan,
+    PlannedPush,
+    Planning,
+    build_planner,
     cell_model_for,
-    load_trajectories,
-    plan_detected,
-    plan_scene,
+    load_planning,
+    plan,
+    save_planning,
+    simulated_cell_model,
 )
-from ._register import (
-    RECORD_NAME,
-    register,
-)
+from ._register import MAPS_NAME, RECORD_NAME, RegistrationMaps, register, save_registered
+from ._staging import staged_output
 
 __all__ = [
+    "DETECT_RECORD",
+    "MAPS_NAME",
+    "PLANS_NAME",
     "RECORD_NAME",
+    "TRAJECTORIES_NAME",
+    "CheckedPlan",
+    "DetectResult",
+    "Detection",
+    "EvaluateResult",
+    "PlannedPush",
+    "Planning",
+    "RegistrationMaps",
+    "build_detector",
+    "build_planner",
     "cell_model_for",
     "detect",
+    "detect_file",
     "evaluate",
-    "load_trajectories",
+    "load_detection",
+    "load_planning",
     "parse_params",
-    "plan_detected",
-    "plan_scene",
+    "plan",
     "pyplot",
     "register",
     "save_before_after",
+    "save_detection",
     "save_heatmap",
     "save_image_panels",
+    "save_plans",
+    "save_planning",
     "save_push_overview",
+    "save_registered",
     "save_registration",
     "save_roc_pr",
     "save_stage_figures",
     "save_timeline",
     "save_tof_frame",
+    "simulated_cell_model",
     "staged_output",
 ]

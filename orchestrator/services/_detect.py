@@ -1,28 +1,30 @@
-"""Offline detection: run a detector plugin on scenes from disk and measure it.
+"""The detection service: a detector plugin fitted and scored on a scene, in memory.
 
-These are the library functions behind `clutterscope detect` and `clutterscope evaluate`; they
-take parsed arguments, return results, and raise `UserError` for anything the user can fix.
-Output folders are written atomically: files are staged in a hidden folder beside the target
-and moved in only once everything succeeded, so a failure leaves nothing half-written.
+`detect` is what the cycle's detect stage and ``clutterscope detect`` both call; it returns a
+`Detection` (scores, metrics against the truth when there is one, the push priorities) and
+writes nothing. `save_detection` writes the durable record (``scores.npy``,
+``superpixels.npy``, ``result.json`` and the figures) that ``clutterscope plan`` and the report
+read back with `load_detection`. Bad input raises `InputError`, naming the file or parameter.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+import numpy.typing as npt
 
+from clutterscope.core import Scene, Target
 from clutterscope.detectors import (
+    DetectionMetrics,
+    Detector,
     LoadedScene,
+    Priorities,
     SceneError,
     colour_image,
     detection_metrics,
@@ -35,25 +37,75 @@ from clutterscope.detectors import (
 )
 from clutterscope.plugins import PluginError, PluginRegistry
 
-from ..common import UserError
+from ..common import InputError
 from ._figures import save_heatmap, save_priorities, save_stage_figures
+from ._staging import staged_output
 
 _T = TypeVar("_T")
 
 __all__ = [
+    "DETECT_RECORD",
     "DetectResult",
+    "Detection",
     "EvaluateResult",
     "build_detector",
     "detect",
+    "detect_file",
     "evaluate",
+    "load_detection",
     "parse_params",
-    "staged_output",
+    "save_detection",
 ]
+
+DETECT_RECORD = "result.json"
+"""The detect folder's record: what ``clutterscope detect --json`` prints."""
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A detector fitted and scored on one scene.
+
+    Attributes:
+        detector: The detector's name.
+        params: The parameters it was built with.
+        scores: (H, W) float32 anomaly scores, higher is more anomalous.
+        seconds: Wall time of fit plus score.
+        metrics: AUC of ROC and PR against the ground truth, or None without truth.
+        priorities: The superpixel priorities and the top-k push targets (docs/method.md,
+            "Superpixel priorities and targets"), or None when none were asked for.
+        stages: The detector's intermediate maps (``stages_``: pre-labels, pure mask, its own
+            superpixels), by name.
+        preview: The (H, W, 3) colour image the superpixels were drawn on, or None.
+    """
+
+    detector: str
+    params: dict[str, Any]
+    scores: npt.NDArray[np.float32]
+    seconds: float
+    metrics: DetectionMetrics | None
+    priorities: Priorities | None
+    stages: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    preview: npt.NDArray[np.uint8] | None = field(default=None, repr=False)
+
+    @property
+    def auc_roc(self) -> float | None:
+        """AUC of ROC against the truth, or None."""
+        return None if self.metrics is None else self.metrics.auc_roc
+
+    @property
+    def auc_pr(self) -> float | None:
+        """Average precision against the truth, or None."""
+        return None if self.metrics is None else self.metrics.auc_pr
+
+    @property
+    def targets(self) -> list[Target]:
+        """The push targets, highest priority first (empty without priorities)."""
+        return [] if self.priorities is None else list(self.priorities.targets)
 
 
 @dataclass(frozen=True)
 class DetectResult:
-    """One detector run on one scene.
+    """What `save_detection` wrote (and ``clutterscope detect`` reports).
 
     Attributes:
         detector: The detector's name.
@@ -65,8 +117,7 @@ class DetectResult:
         scores_path: Where `scores.npy` was written, or None when nothing was written.
         heatmap_path: Where the heatmap PNG was written, or None.
         params: The parameters the detector was built with.
-        targets: The top-k push targets (docs/method.md, "Superpixel priorities and
-            targets"), when outputs were written.
+        targets: The top-k push targets, when outputs were written.
         figures: Stage and priority figures written, by name.
     """
 
@@ -131,14 +182,14 @@ def parse_params(pairs: Sequence[str]) -> dict[str, Any]:
     """Parse `KEY=VALUE` strings; values are JSON where they parse as JSON, else strings.
 
     Raises:
-        UserError: For an item without `=` or with an empty key.
+        InputError: For an item without `=` or with an empty key.
     """
     params: dict[str, Any] = {}
     for pair in pairs:
         key, sep, raw = pair.partition("=")
         key = key.strip()
         if not sep or not key:
-            raise UserError(f"--param {pair!r}: expected KEY=VALUE")
+            raise InputError(f"--param {pair!r}: expected KEY=VALUE")
         try:
             params[key] = json.loads(raw)
         except ValueError:
@@ -146,32 +197,166 @@ def parse_params(pairs: Sequence[str]) -> dict[str, Any]:
     return params
 
 
-def build_detector(registry: PluginRegistry, name: str, params: dict[str, Any]) -> Any:
+def build_detector(registry: PluginRegistry, name: str, params: Mapping[str, Any]) -> Detector:
     """Instantiate detector `name` with `params`, checking the names against its signature.
 
     Raises:
-        UserError: Unknown detector, unknown parameter, or a value the detector rejects.
+        InputError: Unknown detector, unknown parameter, or a value the detector rejects.
     """
     try:
         detector_class = registry.detector(name)
     except PluginError as exc:
-        raise UserError(str(exc)) from exc
+        raise InputError(str(exc)) from exc
     accepted = detector_parameters(detector_class)
     if accepted is not None:
         unknown = sorted(set(params) - set(accepted))
         if unknown:
             known = ", ".join(sorted(accepted)) or "none"
-            raise UserError(
+            raise InputError(
                 f"detector {name!r} has no parameter {', '.join(map(repr, unknown))}; "
                 f"its parameters are: {known}"
             )
     try:
-        return detector_class(**params)
+        return detector_class(**params)  # type: ignore[no-any-return]
     except (TypeError, ValueError) as exc:
-        raise UserError(f"detector {name!r} rejected its parameters: {exc}") from exc
+        raise InputError(f"detector {name!r} rejected its parameters: {exc}") from exc
 
 
 def detect(
+    scene: Scene,
+    detector: Detector,
+    *,
+    name: str,
+    params: Mapping[str, Any] | None = None,
+    truth: npt.NDArray[np.bool_] | None = None,
+    targets: int | None = 3,
+    where: str | None = None,
+) -> Detection:
+    """Fit `detector` on `scene`, score every pixel, measure it and choose the push targets.
+
+    Args:
+        scene: The scene.
+        detector: A built detector (`build_detector`).
+        name: Its name, for the record.
+        params: The parameters it was built with, for the record.
+        truth: (H, W) anomaly mask; with it the AUCs are measured over the valid pixels.
+        targets: How many push targets (top-k superpixels by priority); None skips the
+            priorities and their superpixels, which cost more than a small scene's scoring.
+        where: What error messages name the scene by (its path); the scene's name by default.
+
+    Raises:
+        InputError: The detector rejects the scene or a parameter, or the truth does not fit.
+    """
+    where = where or scene.name
+    started = time.perf_counter()
+    try:
+        detector.fit(scene)
+        scores = np.asarray(detector.score(scene))
+    except SceneError as exc:
+        raise InputError(f"{where}: {exc}") from exc
+    except ValueError as exc:  # scikit-learn's convention: parameters are validated in fit
+        raise InputError(f"detector {name!r} on {where}: {exc}") from exc
+    seconds = time.perf_counter() - started
+    if scores.shape != scene.shape[:2]:
+        raise RuntimeError(
+            f"detector {name!r} returned shape {scores.shape}, expected {scene.shape[:2]}"
+        )
+    scores32 = scores.astype(np.float32, copy=False)
+    metrics = None
+    if truth is not None:
+        try:
+            metrics = detection_metrics(scores32, truth & scene.valid)
+        except ValueError as exc:
+            raise InputError(f"{where}: {exc}") from exc
+    stages: dict[str, Any] = dict(getattr(detector, "stages_", None) or {})
+    priorities = preview = None
+    if targets is not None:
+        preview = colour_image(scene)  # once: a false-colour stand-in costs a pass over bands
+        # The detector's own superpixels when it made them (kmeans-ae does), else SLIC on the
+        # colour image, so a plugin detector gets the same targets as the built-ins.
+        labels = stages.get("superpixels")
+        if labels is None:
+            labels = superpixels(preview)
+        priorities = prioritise(scores32, labels, scene.valid, k=targets)
+    return Detection(
+        name, dict(params or {}), scores32, seconds, metrics, priorities, stages, preview
+    )
+
+
+def save_detection(
+    detection: Detection,
+    scene: Scene,
+    out_dir: Path,
+    *,
+    source: Path,
+    truth: npt.NDArray[np.bool_] | None = None,
+) -> DetectResult:
+    """Write a detection's record: scores, superpixels, heatmap, figures and ``result.json``.
+
+    Atomic: nothing appears in `out_dir` unless everything was written.
+
+    Args:
+        detection: What `detect` returned (with priorities).
+        scene: The scene it scored.
+        out_dir: The detect folder.
+        source: Where the scene was read from (``result.json`` names it for the planner).
+        truth: The ground truth, outlined on the heatmap.
+
+    Raises:
+        InputError: If `out_dir` is a file.
+        ValueError: If the detection has no priorities (`detect` with ``targets=None``).
+    """
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"{out_dir}: --out must be a directory")
+    priorities = detection.priorities
+    if priorities is None or detection.preview is None:
+        raise ValueError("a detection is saved with its priorities: detect with targets")
+    with staged_output(out_dir) as stage:
+        np.save(stage / "scores.npy", detection.scores)
+        title = f"{detection.detector} on {scene.name}"
+        if detection.metrics is not None:
+            title += f"  (AUC ROC {detection.auc_roc:.4f}, PR {detection.auc_pr:.4f})"
+        save_heatmap(detection.scores, stage / "heatmap.png", title=title, truth=truth)
+        figures = save_stage_figures(dict(detection.stages), detection.preview, stage)
+        figures["priorities"] = save_priorities(priorities, detection.preview, stage)
+        np.save(stage / "superpixels.npy", priorities.superpixels)
+        result = _result(detection, scene, source, out_dir, figures)
+        (stage / DETECT_RECORD).write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    return result
+
+
+def load_detection(detect_dir: Path, *, targets: int = 3) -> tuple[LoadedScene, Detection]:
+    """Read back what `save_detection` wrote, with the scene it names.
+
+    The priorities are recomputed from the saved scores and superpixels for `targets` targets
+    (cheap: the superpixels are what cost).
+
+    Raises:
+        InputError: A folder `clutterscope detect --out` did not write, or a scene that cannot
+            be read or does not fit the scores.
+    """
+    try:
+        result = json.loads((detect_dir / DETECT_RECORD).read_text())
+        scene_path = Path(result["scene"])
+        scores = np.load(detect_dir / "scores.npy").astype(np.float32, copy=False)
+        labels = np.load(detect_dir / "superpixels.npy").astype(np.int32, copy=False)
+        name, params = str(result["detector"]), dict(result.get("params") or {})
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(
+            f"{detect_dir}: not a folder `clutterscope detect --out` wrote ({exc})"
+        ) from exc
+    loaded = _guard(load_scene, scene_path)
+    shape = loaded.scene.shape[:2]
+    if scores.shape != shape or labels.shape != shape:
+        raise InputError(f"{detect_dir}: scores {scores.shape} do not fit scene {shape}")
+    priorities = prioritise(scores, labels, loaded.scene.valid, k=targets)
+    seconds = float(result.get("seconds") or 0.0)
+    # The metrics stay in result.json: what is read back is what planning needs.
+    detection = Detection(name, params, scores, seconds, None, priorities)
+    return loaded, detection
+
+
+def detect_file(
     registry: PluginRegistry,
     path: Path,
     *,
@@ -182,7 +367,7 @@ def detect(
     loaded: LoadedScene | None = None,
     targets: int = 3,
 ) -> DetectResult:
-    """Load a scene, fit and score a detector, measure it, and write scores and a heatmap.
+    """``clutterscope detect``: load a scene from disk, `detect`, and `save_detection`.
 
     Args:
         registry: Where detector names are looked up.
@@ -190,75 +375,34 @@ def detect(
         detector: Detector name.
         params: Detector parameters.
         truth_path: Ground-truth mask; overrides truth carried by the scene itself.
-        out_dir: Folder for `scores.npy`, `heatmap.png` and `result.json`; None writes nothing.
+        out_dir: Folder for the record; None writes nothing (and chooses no targets).
         loaded: The scene, if the caller has already loaded it from `path`.
-        targets: How many push targets to choose (top-k superpixels by priority).
+        targets: How many push targets to choose.
 
     Raises:
-        UserError: For any problem with the inputs; nothing is written then.
+        InputError: For any problem with the inputs; nothing is written then.
     """
     params = dict(params or {})
     instance = build_detector(registry, detector, params)
     if loaded is None:
-        loaded = _load(path)
-    scene = loaded.scene
-    truth = loaded.truth
+        loaded = _guard(load_scene, path)
+    scene, truth = loaded.scene, loaded.truth
     if truth_path is not None:
         truth = _guard(load_truth, truth_path, scene.shape[:2])
     if out_dir is not None and out_dir.exists() and not out_dir.is_dir():
-        raise UserError(f"{out_dir}: --out must be a directory")
-
-    started = time.perf_counter()
-    try:
-        instance.fit(scene)
-        scores = np.asarray(instance.score(scene))
-    except SceneError as exc:
-        raise UserError(f"{path}: {exc}") from exc
-    except ValueError as exc:  # scikit-learn's convention: parameters are validated in fit
-        raise UserError(f"detector {detector!r} on {path}: {exc}") from exc
-    seconds = time.perf_counter() - started
-    if scores.shape != scene.shape[:2]:
-        raise RuntimeError(
-            f"detector {detector!r} returned shape {scores.shape}, expected {scene.shape[:2]}"
-        )
-    auc_roc = auc_pr = None
-    if truth is not None:
-        try:
-            metrics = detection_metrics(scores, truth & scene.valid)
-        except ValueError as exc:
-            raise UserError(f"{truth_path or path}: {exc}") from exc
-        auc_roc, auc_pr = metrics.auc_roc, metrics.auc_pr
-
+        raise InputError(f"{out_dir}: --out must be a directory")
+    detection = detect(
+        scene,
+        instance,
+        name=detector,
+        params=params,
+        truth=truth,
+        targets=None if out_dir is None else targets,
+        where=str(path),
+    )
     if out_dir is None:
-        return DetectResult(
-            detector, path, scene.shape, seconds, auc_roc, auc_pr, None, None, params
-        )
-    scores32 = scores.astype(np.float32, copy=False)
-    stages: dict[str, Any] = dict(getattr(instance, "stages_", None) or {})
-    image = colour_image(scene)  # computed once: a false-colour stand-in costs a pass over bands
-    # The detector's own superpixels when it made them (kmeans-ae does), else SLIC on the
-    # colour image, so a plugin detector gets the same targets as the built-ins.
-    labels = stages.get("superpixels")
-    if labels is None:
-        labels = superpixels(image)
-    priorities = prioritise(scores32, labels, scene.valid, k=targets)
-    with staged_output(out_dir) as stage:
-        np.save(stage / "scores.npy", scores32)
-        title = f"{detector} on {scene.name}"
-        if auc_roc is not None:
-            title += f"  (AUC ROC {auc_roc:.4f}, PR {auc_pr:.4f})"
-        save_heatmap(scores32, stage / "heatmap.png", title=title, truth=truth)
-        figures = save_stage_figures(stages, image, stage)
-        figures["priorities"] = save_priorities(priorities, image, stage)
-        np.save(stage / "superpixels.npy", priorities.superpixels)
-        result = DetectResult(
-            detector, path, scene.shape, seconds, auc_roc, auc_pr,
-            out_dir / "scores.npy", out_dir / "heatmap.png", params,
-            targets=[t.to_dict() for t in priorities.targets],
-            figures={name: out_dir / p.name for name, p in figures.items()},
-        )  # fmt: skip
-        (stage / "result.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
-    return result
+        return _result(detection, scene, path, None, {})
+    return save_detection(detection, scene, out_dir, source=path, truth=truth)
 
 
 def evaluate(
@@ -269,10 +413,10 @@ def evaluate(
     params: dict[str, Any] | None = None,
     on_progress: Callable[[Path, int, int], None] | None = None,
 ) -> EvaluateResult:
-    """Run `detect` on every scene found in `sources` (folders are searched recursively).
+    """Run `detect_file` on every scene found in `sources` (folders are searched recursively).
 
     Scenes without ground truth are listed as skipped. Errors in the inputs stop the run with
-    a `UserError` naming the file.
+    an `InputError` naming the file.
     """
     build_detector(registry, detector, dict(params or {}))  # fail fast on a bad name
     paths: list[Path] = []
@@ -280,59 +424,54 @@ def evaluate(
         if source.is_dir():
             found = _guard(find_scenes, source)
             if not found:
-                raise UserError(f"{source}: no scenes (.hdr, .mat, .npy, scene folders) found")
+                raise InputError(f"{source}: no scenes (.hdr, .mat, .npy, scene folders) found")
             paths.extend(found)
         elif source.exists():
             paths.append(source)
         else:
-            raise UserError(f"{source}: no such file or directory")
+            raise InputError(f"{source}: no such file or directory")
     results: list[DetectResult] = []
     skipped: list[tuple[Path, str]] = []
     for index, path in enumerate(paths):
         if on_progress:
             on_progress(path, index, len(paths))
-        loaded = _load(path)
+        loaded = _guard(load_scene, path)
         if loaded.truth is None:
             skipped.append((path, "no ground truth"))
             continue
-        results.append(detect(registry, path, detector=detector, params=params, loaded=loaded))
+        results.append(detect_file(registry, path, detector=detector, params=params, loaded=loaded))
     if on_progress:
         on_progress(paths[-1], len(paths), len(paths))
     return EvaluateResult(detector, results, skipped)
 
 
-@contextmanager
-def staged_output(out_dir: Path) -> Iterator[Path]:
-    """Yield a staging folder; on success move its files into `out_dir`, else delete it.
-
-    The staging folder sits beside `out_dir` (same file system, so the moves are renames).
-    `out_dir` itself is created only when the staged work succeeded; entries already in it
-    with the same names are replaced, others are left alone.
-    """
-    out_dir = out_dir.absolute()
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
-        yield stage
-        out_dir.mkdir(exist_ok=True)
-        for item in stage.iterdir():
-            target = out_dir / item.name
-            if target.is_dir() and not target.is_symlink():
-                shutil.rmtree(target)  # a rerun replaces a folder it wrote before, whole
-            os.replace(item, target)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
-
-
-def _load(path: Path) -> LoadedScene:
-    return _guard(load_scene, path)
+def _result(
+    detection: Detection,
+    scene: Scene,
+    source: Path,
+    out_dir: Path | None,
+    figures: Mapping[str, Path],
+) -> DetectResult:
+    return DetectResult(
+        detection.detector,
+        source,
+        scene.shape,
+        detection.seconds,
+        detection.auc_roc,
+        detection.auc_pr,
+        None if out_dir is None else out_dir / "scores.npy",
+        None if out_dir is None else out_dir / "heatmap.png",
+        detection.params,
+        targets=[t.to_dict() for t in detection.targets],
+        figures={} if out_dir is None else {n: out_dir / p.name for n, p in figures.items()},
+    )
 
 
 def _guard(action: Callable[..., _T], *args: Any) -> _T:
     try:
         return action(*args)
     except SceneError as exc:
-        raise UserError(str(exc)) from exc
+        raise InputError(str(exc)) from exc
 
 
 def _mean(values: Sequence[float | None]) -> float | None:

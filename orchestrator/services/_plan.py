@@ -1,15 +1,19 @@
-"""`clutterscope plan`: push plans for a scored scene, checked by the safety envelope.
+"""The planning service: push plans for a detection, each checked by the safety envelope.
 
-The planner is a plugin; the safety check is not: every plan is checked here with
-`check_plan` against the cell's envelope before it is reported as executable, whatever the
-planner claims (docs/architecture.md, "Contracts": safety checks run in the orchestrator,
-never in a plugin).
+`plan` is what the cycle's plan stage and ``clutterscope plan`` both call; it returns a
+`Planning` whose every `CheckedPlan` carries the orchestrator's own verdict. The planner is a
+plugin; the safety check is not: every plan is checked here with `check_plan` against the
+envelope before it is reported as executable, whatever the planner claims
+(docs/architecture.md, "Contracts": safety checks run in the orchestrator, never in a plugin).
+`save_planning` writes ``plans.json``, ``plans.png`` and the trajectories; `load_planning`
+reads them back for a push stage run on its own.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,11 +21,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from clutterscope.core import HOME_JOINTS, RAIL_TRAVEL, CellGeometry
-from clutterscope.detectors import SceneError, load_scene, prioritise
+from clutterscope.core import HOME_JOINTS, RAIL_TRAVEL, CellGeometry, Scene
 from clutterscope.planners import (
     ArmKinematics,
     CellModel,
+    Planner,
     PushPlan,
     SafetyEnvelope,
     Trajectory,
@@ -29,18 +33,97 @@ from clutterscope.planners import (
 )
 from clutterscope.plugins import PluginError, PluginRegistry
 
-from ..common import UserError
-from ._detect import staged_output
+from ..common import InputError
+from ._detect import Detection
+from ._staging import staged_output
 
 __all__ = [
+    "PLANS_NAME",
     "TRAJECTORIES_NAME",
-    "PlanResult",
+    "CheckedPlan",
+    "PlannedPush",
+    "Planning",
+    "build_planner",
     "cell_model_for",
-    "load_trajectories",
-    "plan_detected",
-    "plan_scene",
+    "load_planning",
+    "plan",
+    "save_planning",
     "simulated_cell_model",
 ]
+
+PLANS_NAME = "plans.json"
+"""The plan folder's record: what ``clutterscope plan --json`` prints."""
+
+TRAJECTORIES_NAME = "trajectories.npz"
+"""File beside plans.json holding each planned push's sampled trajectory."""
+
+
+@dataclass(frozen=True)
+class CheckedPlan:
+    """A planner's plan with the orchestrator's safety verdict on it.
+
+    Attributes:
+        plan: What the planner returned.
+        safe: Whether the plan may be executed: the planner found one and `check_plan`
+            passed it against the envelope.
+        reasons: Why not, when not safe (the planner's or the envelope's).
+    """
+
+    plan: PushPlan
+    safe: bool
+    reasons: tuple[str, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The plan's entry in plans.json."""
+        return _plan_dict(self.plan, self.safe, self.reasons)
+
+
+@dataclass(frozen=True)
+class Planning:
+    """Every plan for one detection, checked.
+
+    Attributes:
+        planner: The planner's name.
+        plans: One per target, in the detection's priority order.
+        seconds: Wall time of the planner.
+    """
+
+    planner: str
+    plans: list[CheckedPlan]
+    seconds: float
+
+    @property
+    def safe(self) -> int:
+        """How many plans may be executed."""
+        return sum(c.safe for c in self.plans)
+
+    def to_dict(self, *, scene: Path | None = None, out: Path | None = None) -> dict[str, Any]:
+        """The JSON object `clutterscope plan --json` prints and plans.json holds."""
+        return {
+            "planner": self.planner,
+            "scene": None if scene is None else str(scene),
+            "seconds": round(self.seconds, 6),
+            "plans": [c.to_dict() for c in self.plans],
+            "out": None if out is None else str(out),
+        }
+
+    def pushes(self) -> list[PlannedPush]:
+        """The plans as the push stage executes them."""
+        return [PlannedPush(c.to_dict(), c.plan.trajectory) for c in self.plans]
+
+
+@dataclass(frozen=True)
+class PlannedPush:
+    """A plan as the push stage executes it: its plans.json entry and its trajectory.
+
+    Attributes:
+        record: The plan's entry in plans.json (target, safety verdict, rail position, start
+            and end in the world).
+        trajectory: The sampled joint trajectory, or None when the planner found no push.
+    """
+
+    record: dict[str, Any]
+    trajectory: Trajectory | None
 
 
 def simulated_cell_model() -> CellModel:
@@ -58,59 +141,164 @@ def simulated_cell_model() -> CellModel:
     )
 
 
-@dataclass(frozen=True)
-class PlanResult:
-    """Plans for one scored scene, each with the orchestrator's own safety verdict."""
-
-    planner: str
-    scene: Path
-    plans: list[PushPlan]
-    verdicts: list[tuple[bool, tuple[str, ...]]]
-    seconds: float
-    out_dir: Path | None
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON object `clutterscope plan --json` prints."""
-        return {
-            "planner": self.planner,
-            "scene": str(self.scene),
-            "seconds": round(self.seconds, 6),
-            "plans": [
-                _plan_dict(plan, ok, reasons)
-                for plan, (ok, reasons) in zip(self.plans, self.verdicts, strict=True)
-            ],
-            "out": str(self.out_dir) if self.out_dir else None,
-        }
-
-
-def plan_scene(
-    registry: PluginRegistry,
-    detect_dir: Path,
+def cell_model_for(
+    geometry: CellGeometry,
     *,
-    planner: str = "radial-push",
-    targets: int = 3,
-    out_dir: Path | None = None,
-    cell: CellModel | None = None,
-) -> PlanResult:
-    """Plan pushes for the top targets of a scene `clutterscope detect --out` scored.
+    joints: npt.ArrayLike,
+    rail: float,
+    rail_limits: tuple[float, float],
+    kinematics: ArmKinematics | None = None,
+) -> CellModel:
+    """The planner's model of a cell with the arm and rail where they are now.
+
+    A plan starts from, and returns to, `joints` and `rail`.
 
     Args:
-        registry: Where the planner is looked up.
-        detect_dir: The folder detect wrote (result.json names the scene; scores.npy and
-            superpixels.npy beside it).
-        planner: Planner name.
-        targets: How many targets (top-k superpixels by priority).
-        out_dir: Where to write plans.json and plans.png; None writes nothing.
-        cell: The workcell model; the simulated cell's by default.
+        geometry: The cell's transforms.
+        joints: The arm's joints now, (6,) rad.
+        rail: The rail position now, m.
+        rail_limits: The rail's soft limits (low, high), m (the rail driver's `limits`).
+        kinematics: The arm's kinematics; the UR3e's by default.
     """
-    return plan_detected(
-        registry,
-        detect_dir,
-        cell=cell or simulated_cell_model(),
-        planner=planner,
-        targets=targets,
-        out_dir=out_dir,
+    from clutterscope.drivers import Ur3eKinematics
+
+    q = np.asarray(joints, dtype=float)
+    if q.shape != (6,) or not np.all(np.isfinite(q)):
+        raise ValueError(f"joints must be six finite angles, got {q.tolist()}")
+    return CellModel(
+        kinematics=kinematics if kinematics is not None else Ur3eKinematics(),
+        base_origin=geometry.base_origin,
+        base_yaw=geometry.base_yaw,
+        rail_axis=geometry.rail_axis,
+        rail_limits=(float(rail_limits[0]), float(rail_limits[1])),
+        tip_offset=tuple(float(v) for v in geometry.tool_T_tip[:3, 3]),  # type: ignore[arg-type]
+        base_R_tool_down=geometry.tool_down,
+        table_height=geometry.mat_top,
+        workspace_min=geometry.workspace_min,
+        workspace_max=geometry.workspace_max,
+        current_joints=tuple(float(v) for v in q),  # type: ignore[arg-type]
+        current_rail=float(rail),
     )
+
+
+def build_planner(registry: PluginRegistry, name: str, params: Mapping[str, Any]) -> Planner:
+    """Instantiate planner `name` with `params`.
+
+    Raises:
+        InputError: Unknown planner, or parameters it rejects.
+    """
+    try:
+        planner_class = registry.planner(name)
+    except PluginError as exc:
+        raise InputError(str(exc)) from exc
+    try:
+        return planner_class(**params)  # type: ignore[no-any-return]
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"planner {name!r} rejected its parameters: {exc}") from exc
+
+
+def plan(
+    scene: Scene,
+    detection: Detection,
+    planner: Planner,
+    cell: CellModel,
+    envelope: SafetyEnvelope,
+    *,
+    name: str,
+) -> Planning:
+    """Plan a push for each of the detection's targets and check every plan.
+
+    Args:
+        scene: The registered scene (depth, intrinsics and pose are needed).
+        detection: Its detection, with priorities (its targets are planned, in order).
+        planner: A built planner (`build_planner`).
+        cell: The cell as it is now (`cell_model_for`).
+        envelope: What every plan is checked against.
+        name: The planner's name, for the record.
+
+    Raises:
+        InputError: A scene without depth, intrinsics and pose, or scores that do not fit.
+    """
+    if scene.depth is None or scene.intrinsics is None or scene.pose is None:
+        raise InputError(
+            f"{scene.name}: planning needs depth, intrinsics and pose (a registered scene)"
+        )
+    if detection.scores.shape != scene.shape[:2]:
+        raise InputError(
+            f"{scene.name}: scores {detection.scores.shape} do not fit scene {scene.shape[:2]}"
+        )
+    started = time.perf_counter()
+    plans = list(planner.plan(scene, detection.scores, detection.targets, cell))
+    seconds = time.perf_counter() - started
+    checked: list[CheckedPlan] = []
+    for push in plans:
+        if not push.ok:
+            checked.append(CheckedPlan(push, False, tuple(push.reasons)))
+            continue
+        verdict = check_plan(push, envelope)
+        checked.append(CheckedPlan(push, verdict.ok, tuple(verdict.reasons)))
+    return Planning(name, checked, seconds)
+
+
+def save_planning(
+    planning: Planning, scene: Scene, out_dir: Path, *, scene_path: Path | None = None
+) -> dict[str, Any]:
+    """Write plans.json, plans.png and the trajectories of every plan that has one; atomic.
+
+    Returns:
+        The plans.json document.
+    """
+    from ._figures import save_plans
+
+    document = planning.to_dict(scene=scene_path, out=out_dir)
+    with staged_output(out_dir) as stage:
+        (stage / PLANS_NAME).write_text(json.dumps(document, indent=2) + "\n")
+        rgb = scene.rgb if scene.rgb is not None else np.zeros((*scene.shape[:2], 3), np.uint8)
+        save_plans([c.plan for c in planning.plans], rgb, stage / "plans.png")
+        arrays: dict[str, npt.NDArray[Any]] = {}
+        for index, checked in enumerate(planning.plans):
+            trajectory = checked.plan.trajectory
+            if trajectory is not None:
+                arrays[f"plan_{index}_times"] = trajectory.times
+                arrays[f"plan_{index}_joints"] = trajectory.joints
+                arrays[f"plan_{index}_segments"] = np.asarray(trajectory.segments)
+        np.savez(stage / TRAJECTORIES_NAME, **arrays)  # type: ignore[arg-type]
+    return document
+
+
+def load_planning(plan_dir: Path) -> list[PlannedPush]:
+    """What `save_planning` wrote, as the push stage executes it.
+
+    Raises:
+        InputError: If plans.json or the trajectories are missing or malformed.
+    """
+    try:
+        documents = json.loads((plan_dir / PLANS_NAME).read_text())["plans"]
+        if not isinstance(documents, list):
+            raise TypeError("'plans' is not a list")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(
+            f"{plan_dir}: no readable {PLANS_NAME} ({exc}); run the plan stage"
+        ) from exc
+    trajectories = _load_trajectories(plan_dir)
+    return [PlannedPush(dict(doc), trajectories.get(i)) for i, doc in enumerate(documents)]
+
+
+def _load_trajectories(plan_dir: Path) -> dict[int, Trajectory]:
+    path = plan_dir / TRAJECTORIES_NAME
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            indices = sorted(int(key.split("_")[1]) for key in data.files if key.endswith("_times"))
+            return {
+                index: Trajectory(
+                    times=np.asarray(data[f"plan_{index}_times"], dtype=np.float64),
+                    joints=np.asarray(data[f"plan_{index}_joints"], dtype=np.float64),
+                    segments=tuple(str(s) for s in data[f"plan_{index}_segments"]),
+                )
+                for index in indices
+            }
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"{path}: no readable push trajectories ({exc})") from exc
 
 
 def _plan_dict(plan: PushPlan, safe: bool, reasons: tuple[str, ...]) -> dict[str, Any]:
@@ -149,150 +337,3 @@ def _plan_dict(plan: PushPlan, safe: bool, reasons: tuple[str, ...]) -> dict[str
             float(v) if np.isfinite(v) else None for v in np.asarray(plan.candidate_volumes)
         ],
     }
-
-
-# --- the cycle's planning (orchestrator/cycle/_stages.py) ---------------------------------------
-
-TRAJECTORIES_NAME = "trajectories.npz"
-"""File beside plans.json holding each planned push's sampled trajectory."""
-
-
-def cell_model_for(
-    geometry: CellGeometry,
-    *,
-    joints: npt.ArrayLike,
-    rail: float,
-    rail_limits: tuple[float, float],
-    kinematics: ArmKinematics | None = None,
-) -> CellModel:
-    """The planner's model of a cell with the arm and rail where they are now.
-
-    Like `simulated_cell_model`, from the cell's calibration (`CellGeometry`), but with the
-    current state: a plan starts from, and returns to, `joints` and `rail`.
-
-    Args:
-        geometry: The cell's transforms.
-        joints: The arm's joints now, (6,) rad.
-        rail: The rail position now, m.
-        rail_limits: The rail's soft limits (low, high), m (the rail driver's `limits`).
-        kinematics: The arm's kinematics; the UR3e's by default.
-    """
-    from clutterscope.drivers import Ur3eKinematics
-
-    q = np.asarray(joints, dtype=float)
-    if q.shape != (6,) or not np.all(np.isfinite(q)):
-        raise ValueError(f"joints must be six finite angles, got {q.tolist()}")
-    return CellModel(
-        kinematics=kinematics if kinematics is not None else Ur3eKinematics(),
-        base_origin=geometry.base_origin,
-        base_yaw=geometry.base_yaw,
-        rail_axis=geometry.rail_axis,
-        rail_limits=(float(rail_limits[0]), float(rail_limits[1])),
-        tip_offset=tuple(float(v) for v in geometry.tool_T_tip[:3, 3]),  # type: ignore[arg-type]
-        base_R_tool_down=geometry.tool_down,
-        table_height=geometry.mat_top,
-        workspace_min=geometry.workspace_min,
-        workspace_max=geometry.workspace_max,
-        current_joints=tuple(float(v) for v in q),  # type: ignore[arg-type]
-        current_rail=float(rail),
-    )
-
-
-def plan_detected(
-    registry: PluginRegistry,
-    detect_dir: Path,
-    *,
-    cell: CellModel,
-    planner: str = "radial-push",
-    params: dict[str, Any] | None = None,
-    targets: int = 3,
-    out_dir: Path | None = None,
-) -> PlanResult:
-    """`plan_scene` with planner parameters, for a cell in its current state.
-
-    Every plan is checked here with `check_plan` against `SafetyEnvelope(cell)`, whatever the
-    planner says. With `out_dir`, writes plans.json and plans.png as `plan_scene` does, and
-    `TRAJECTORIES_NAME` with the trajectory of every plan that has one (read it back with
-    `load_trajectories`).
-
-    Raises:
-        UserError: Unknown planner, parameters it rejects, or a detect folder or scene that
-            cannot be read or has no depth, intrinsics and pose.
-    """
-    try:
-        planner_class = registry.planner(planner)
-    except PluginError as exc:
-        raise UserError(str(exc)) from exc
-    try:
-        instance = planner_class(**dict(params or {}))
-    except (TypeError, ValueError) as exc:
-        raise UserError(f"planner {planner!r} rejected its parameters: {exc}") from exc
-    try:
-        result = json.loads((detect_dir / "result.json").read_text())
-        scene_path = Path(result["scene"])
-        scores = np.load(detect_dir / "scores.npy")
-        labels = np.load(detect_dir / "superpixels.npy")
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise UserError(
-            f"{detect_dir}: not a folder `clutterscope detect --out` wrote ({exc})"
-        ) from exc
-    try:
-        scene = load_scene(scene_path).scene
-    except SceneError as exc:
-        raise UserError(str(exc)) from exc
-    if scene.depth is None or scene.intrinsics is None or scene.pose is None:
-        raise UserError(
-            f"{scene_path}: planning needs depth, intrinsics and pose (a registered scene)"
-        )
-    if scores.shape != scene.shape[:2] or labels.shape != scene.shape[:2]:
-        raise UserError(f"{detect_dir}: scores {scores.shape} do not fit scene {scene.shape[:2]}")
-    chosen = prioritise(scores, labels.astype(np.int32), scene.valid, k=targets).targets
-    started = time.perf_counter()
-    plans = list(instance.plan(scene, scores, chosen, cell))
-    seconds = time.perf_counter() - started
-    envelope = SafetyEnvelope(cell)
-    verdicts: list[tuple[bool, tuple[str, ...]]] = []
-    for plan in plans:
-        if not plan.ok:
-            verdicts.append((False, tuple(plan.reasons)))
-            continue
-        verdict = check_plan(plan, envelope)
-        verdicts.append((verdict.ok, tuple(verdict.reasons)))
-    outcome = PlanResult(planner, scene_path, plans, verdicts, seconds, out_dir)
-    if out_dir is not None:
-        from ._figures import save_plans
-
-        with staged_output(out_dir) as stage:
-            (stage / "plans.json").write_text(json.dumps(outcome.to_dict(), indent=2) + "\n")
-            rgb = scene.rgb if scene.rgb is not None else np.zeros((*scene.shape[:2], 3), np.uint8)
-            save_plans(plans, rgb, stage / "plans.png")
-            arrays: dict[str, npt.NDArray[Any]] = {}
-            for index, plan in enumerate(plans):
-                if plan.trajectory is not None:
-                    arrays[f"plan_{index}_times"] = plan.trajectory.times
-                    arrays[f"plan_{index}_joints"] = plan.trajectory.joints
-                    arrays[f"plan_{index}_segments"] = np.asarray(plan.trajectory.segments)
-            np.savez(stage / TRAJECTORIES_NAME, **arrays)  # type: ignore[arg-type]
-    return outcome
-
-
-def load_trajectories(plan_dir: Path) -> dict[int, Trajectory]:
-    """The trajectories `plan_detected` wrote, by plan index (plans without one are absent).
-
-    Raises:
-        UserError: If the file is missing or malformed.
-    """
-    path = plan_dir / TRAJECTORIES_NAME
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            indices = sorted(int(key.split("_")[1]) for key in data.files if key.endswith("_times"))
-            return {
-                index: Trajectory(
-                    times=np.asarray(data[f"plan_{index}_times"], dtype=np.float64),
-                    joints=np.asarray(data[f"plan_{index}_joints"], dtype=np.float64),
-                    segments=tuple(str(s) for s in data[f"plan_{index}_segments"]),
-                )
-                for index in indices
-            }
-    except (OSError, ValueError, KeyError) as exc:
-        raise UserError(f"{path}: no readable push trajectories ({exc})") from exc

@@ -23,7 +23,7 @@ import pytest
 import zenoh
 
 from clutterscope.orchestrator.bus._router import open_router, router_config, run_router
-from clutterscope.orchestrator.common._errors import UserError
+from clutterscope.orchestrator.common import InputError
 from clutterscope.orchestrator.config._config import ZenohSettings, zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
@@ -184,7 +184,7 @@ def test_the_users_file_is_found_next_to_the_router_config(tmp_path: Path) -> No
 def test_a_config_that_is_not_a_router_is_refused(tmp_path: Path) -> None:
     peer = tmp_path / "peer.json5"
     peer.write_text('{ mode: "peer" }')
-    with pytest.raises(UserError, match='a router config says mode: "router"'):
+    with pytest.raises(InputError, match='a router config says mode: "router"'):
         router_config(peer)
 
 

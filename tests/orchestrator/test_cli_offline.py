@@ -191,7 +191,7 @@ def test_sim_scan_of_an_unknown_scenario_is_one_line_and_writes_nothing(tmp_path
 
 
 def test_staged_output_replaces_what_an_earlier_run_wrote(tmp_path):
-    from clutterscope.orchestrator.services._detect import staged_output
+    from clutterscope.orchestrator.services import staged_output
 
     out = tmp_path / "out"
     for run in ("first", "second"):

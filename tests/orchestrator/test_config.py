@@ -14,7 +14,7 @@ import yaml
 import zenoh
 
 from clutterscope.orchestrator.cli import main
-from clutterscope.orchestrator.common._errors import UserError
+from clutterscope.orchestrator.common import InputError
 from clutterscope.orchestrator.config._config import (
     DRIVER_KINDS,
     DaemonConfig,
@@ -44,7 +44,7 @@ def _write(tmp_path: Path, data: Any, name: str = "cell.yaml") -> Path:
     return path
 
 
-def _problems(exc: pytest.ExceptionInfo[UserError]) -> list[str]:
+def _problems(exc: pytest.ExceptionInfo[InputError]) -> list[str]:
     return str(exc.value).splitlines()
 
 
@@ -124,7 +124,7 @@ def test_an_unknown_key_is_rejected_naming_it(tmp_path: Path, place: str) -> Non
         node = node[section]
     node[key] = 1
     path = _write(tmp_path, data)
-    with pytest.raises(UserError) as exc:
+    with pytest.raises(InputError) as exc:
         load_config(path)
     assert _problems(exc) == [f"{path}: {place}: unknown key"]
 
@@ -134,7 +134,7 @@ def test_every_driver_kind_is_required(tmp_path: Path, kind: str) -> None:
     data = _sample()
     del data["drivers"][kind]
     path = _write(tmp_path, data)
-    with pytest.raises(UserError) as exc:
+    with pytest.raises(InputError) as exc:
         load_config(path)
     assert _problems(exc) == [f"{path}: drivers.{kind}: missing (required)"]
 
@@ -170,7 +170,7 @@ def test_a_bad_value_is_rejected_naming_its_place(tmp_path: Path, place: str, va
         node = node[section]
     node[key] = value
     path = _write(tmp_path, data)
-    with pytest.raises(UserError) as exc:
+    with pytest.raises(InputError) as exc:
         load_config(path)
     (line,) = _problems(exc)
     assert line.startswith(f"{path}: {place}")
@@ -182,7 +182,7 @@ def test_each_problem_is_one_line(tmp_path: Path) -> None:
     data["drivers"]["lamp"]["backnd"] = "mock"
     data["drivers"]["lamp"].pop("backend")
     path = _write(tmp_path, data)
-    with pytest.raises(UserError) as exc:
+    with pytest.raises(InputError) as exc:
         load_config(path)
     assert sorted(_problems(exc)) == sorted(
         [
@@ -195,7 +195,7 @@ def test_each_problem_is_one_line(tmp_path: Path) -> None:
 
 def test_cell_and_drivers_are_required(tmp_path: Path) -> None:
     path = _write(tmp_path, {"cycle": {"pushes": 1}})
-    with pytest.raises(UserError) as exc:
+    with pytest.raises(InputError) as exc:
         load_config(path)
     assert _problems(exc) == [
         f"{path}: cell: missing (required)",
@@ -207,7 +207,7 @@ def test_a_remote_driver_needs_node_zenoh(tmp_path: Path) -> None:
     data = _sample()
     data["drivers"]["arm"]["node"] = "remote"
     path = _write(tmp_path, data)
-    with pytest.raises(UserError, match=r"remote drivers \(arm\) need node_zenoh"):
+    with pytest.raises(InputError, match=r"remote drivers \(arm\) need node_zenoh"):
         load_config(path)
 
 
@@ -227,7 +227,7 @@ def test_inconsistent_zenoh_settings_are_rejected(
     data = _sample()
     data["zenoh"] = zenoh_section
     path = _write(tmp_path, data)
-    with pytest.raises(UserError) as exc:
+    with pytest.raises(InputError) as exc:
         load_config(path)
     (line,) = _problems(exc)
     assert line.startswith(f"{path}: zenoh: ") and problem in line
@@ -245,7 +245,7 @@ def test_a_password_is_never_shown(tmp_path: Path) -> None:
     assert "hunter2" not in config.model_dump_json() and "hunter2" not in repr(config)
     assert config.zenoh.resolved_password() == "hunter2"
     data["zenoh"]["password"] = ["hunter2"]
-    with pytest.raises(UserError) as exc:
+    with pytest.raises(InputError) as exc:
         load_config(_write(tmp_path, data))
     assert "zenoh.password" in str(exc.value) and "hunter2" not in str(exc.value)
 
@@ -321,25 +321,25 @@ def test_config_validate_and_a_start_refuse_the_same_settings_in_the_same_words(
 
 def test_a_yaml_error_names_the_file_and_line(tmp_path: Path) -> None:
     path = _write(tmp_path, "cell: sim-cell\ndrivers: [lamp\n")
-    with pytest.raises(UserError, match=rf"^{path}: not valid YAML: line 3, column 1: "):
+    with pytest.raises(InputError, match=rf"^{path}: not valid YAML: line 3, column 1: "):
         load_config(path)
 
 
 def test_a_key_given_twice_is_rejected(tmp_path: Path) -> None:
     path = _write(tmp_path, SIM_SAMPLE.read_text() + "\ncell: other-cell\n")
-    with pytest.raises(UserError, match=r"duplicate key 'cell'"):
+    with pytest.raises(InputError, match=r"duplicate key 'cell'"):
         load_config(path)
 
 
 @pytest.mark.parametrize("text", ["", "- a list\n", "just text\n"])
 def test_a_file_that_is_not_a_mapping_is_rejected(tmp_path: Path, text: str) -> None:
     path = _write(tmp_path, text)
-    with pytest.raises(UserError, match=rf"^{path}: expected a mapping"):
+    with pytest.raises(InputError, match=rf"^{path}: expected a mapping"):
         load_config(path)
 
 
 def test_a_missing_file_is_a_user_error(tmp_path: Path) -> None:
-    with pytest.raises(UserError, match=r"cannot read the configuration .*nothing\.yaml"):
+    with pytest.raises(InputError, match=r"cannot read the configuration .*nothing\.yaml"):
         load_config(tmp_path / "nothing.yaml")
 
 
@@ -390,7 +390,7 @@ def test_a_later_override_wins_and_none_is_no_change() -> None:
 def test_overriding_the_mode_to_client_follows_the_client_default() -> None:
     loaded = load_config(SIM_SAMPLE)
     # The sample sets listen explicitly, so a client must also drop it...
-    with pytest.raises(UserError, match="a client accepts no sessions"):
+    with pytest.raises(InputError, match="a client accepts no sessions"):
         loaded.with_overrides(["zenoh.mode=client", "zenoh.connect=[tcp/10.0.0.5:7447]"])
     config = loaded.with_overrides(
         ["zenoh.mode=client", "zenoh.listen=[]", "zenoh.connect=[tcp/10.0.0.5:7447]"]
@@ -418,7 +418,7 @@ def test_overriding_the_mode_to_client_follows_the_client_default() -> None:
     ],
 )
 def test_a_bad_override_is_a_user_error(override: str, message: str) -> None:
-    with pytest.raises(UserError) as exc:
+    with pytest.raises(InputError) as exc:
         default_config().with_overrides([override])
     assert str(exc.value).startswith(message)
     assert "unclosed" not in str(exc.value)
@@ -437,9 +437,9 @@ def test_a_driver_node_takes_its_kind_entry_and_the_node_session() -> None:
 
 
 def test_a_driver_node_refuses_an_embedded_driver_and_an_unknown_kind() -> None:
-    with pytest.raises(UserError, match=r"drivers\.arm\.node is 'embedded'"):
+    with pytest.raises(InputError, match=r"drivers\.arm\.node is 'embedded'"):
         load_driver_node_config(SIM_SAMPLE, "arm")
-    with pytest.raises(UserError, match=r"unknown driver kind 'laser'"):
+    with pytest.raises(InputError, match=r"unknown driver kind 'laser'"):
         load_driver_node_config(MULTIHOST_SAMPLE, "laser")
 
 
@@ -474,7 +474,7 @@ def test_zenoh_config_without_credentials_leaves_auth_unset() -> None:
 
 def test_zenoh_config_needs_the_password_variable_set() -> None:
     settings = ZenohSettings(user="daemon", password_env="CELL_PASSWORD")
-    with pytest.raises(UserError, match=r"\$CELL_PASSWORD, which is not set"):
+    with pytest.raises(InputError, match=r"\$CELL_PASSWORD, which is not set"):
         zenoh_config(settings, environ={})
 
 
@@ -497,11 +497,11 @@ def test_a_relative_config_file_is_relative_to_the_yaml_folder(tmp_path: Path) -
 
 
 def test_zenoh_config_reports_a_missing_or_invalid_file(tmp_path: Path) -> None:
-    with pytest.raises(UserError, match=r"does not exist"):
+    with pytest.raises(InputError, match=r"does not exist"):
         zenoh_config(ZenohSettings(config_file=tmp_path / "absent.json5"))
     bad = tmp_path / "bad.json5"
     bad.write_text("{ no_such_section: {} }")
-    with pytest.raises(UserError, match=r"Zenoh rejects .*bad\.json5"):
+    with pytest.raises(InputError, match=r"Zenoh rejects .*bad\.json5"):
         zenoh_config(ZenohSettings(config_file=bad))
 
 

@@ -14,12 +14,21 @@ from typing import Any
 import numpy as np
 import pytest
 
-from clutterscope.orchestrator.common._errors import UserError
-from clutterscope.orchestrator.runs._report import _pass_maps, stage_statuses, write_report
-from clutterscope.orchestrator.services._detect import detect
-from clutterscope.orchestrator.services._plan import plan_scene
-from clutterscope.orchestrator.services._register import register
-from clutterscope.perception import open_scan, select_passes
+from clutterscope.orchestrator.common import InputError
+from clutterscope.orchestrator.runs._report import stage_statuses, write_report
+from clutterscope.orchestrator.services import (
+    Planning,
+    RegistrationMaps,
+    build_planner,
+    detect_file,
+    load_detection,
+    plan,
+    register,
+    save_planning,
+    save_registered,
+    simulated_cell_model,
+)
+from clutterscope.planners import SafetyEnvelope
 from clutterscope.plugins import load_registry
 from clutterscope.sim import PassPlan, write_scan
 
@@ -81,18 +90,31 @@ def scan_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def _plan(registry, detect_dir: Path, out_dir: Path) -> Planning:
+    """What `clutterscope plan` does: the planning service on a detect folder."""
+    loaded, detection = load_detection(detect_dir, targets=3)
+    cell = simulated_cell_model()
+    planner = build_planner(registry, "radial-push", {})
+    planning = plan(
+        loaded.scene, detection, planner, cell, SafetyEnvelope(cell), name="radial-push"
+    )
+    save_planning(planning, loaded.scene, out_dir, scene_path=loaded.path)
+    return planning
+
+
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory: pytest.TempPathFactory, scan_dir: Path) -> Path:
     """A whole run folder, each stage's output written by the offline CLI's functions."""
     run = tmp_path_factory.mktemp("runs") / "20251214T120000Z-blocks"
     run.mkdir()
     shutil.copytree(scan_dir, run / "scan")
-    register(run / "scan", run / "scene")
+    save_registered(register(run / "scan"), run / "scene")
     registry = load_registry()
-    detected = detect(registry, run / "scene", detector="rx", out_dir=run / "detect")
-    planned = plan_scene(registry, run / "detect", out_dir=run / "plan")
+    detected = detect_file(registry, run / "scene", detector="rx", out_dir=run / "detect")
+    planned = _plan(registry, run / "detect", run / "plan")
     pushes = [
-        {"target": p.label, "status": "skipped", "reason": p.status.value} for p in planned.plans
+        {"target": c.plan.label, "status": "skipped", "reason": c.plan.status.value}
+        for c in planned.plans
     ]
     (run / "push").mkdir()
     (run / "push" / "pushes.json").write_text(json.dumps({"pushes": pushes}))
@@ -343,9 +365,9 @@ def test_full_run_report_tables_show_results_and_state_durations(
 def test_plans_json_lists_every_candidate_ray(full_run: Path) -> None:
     plans = json.loads((full_run / "plan" / "plans.json").read_text())["plans"]
     assert plans
-    for plan in plans:
-        directions = plan["candidate_directions_deg"]
-        volumes = plan["candidate_volumes_m3"]
+    for entry in plans:
+        directions = entry["candidate_directions_deg"]
+        volumes = entry["candidate_volumes_m3"]
         assert len(directions) == len(volumes) == 24
         assert np.allclose(np.diff(directions), 15.0)
         assert all(v is None or v >= 0.0 for v in volumes)
@@ -465,12 +487,12 @@ def test_stage_statuses_infer_what_run_json_does_not_record(tmp_path: Path) -> N
 
 
 def test_a_folder_without_run_json_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(UserError, match="run.json: no such file"):
+    with pytest.raises(InputError, match="run.json: no such file"):
         write_report(tmp_path)
-    with pytest.raises(UserError, match="no such directory"):
+    with pytest.raises(InputError, match="no such directory"):
         write_report(tmp_path / "absent")
     (tmp_path / "run.json").write_text("[1, 2]")
-    with pytest.raises(UserError, match="expected a JSON object"):
+    with pytest.raises(InputError, match="expected a JSON object"):
         write_report(tmp_path)
     assert not (tmp_path / "report.html").exists()
 
@@ -481,7 +503,7 @@ def test_homography_registration_footprints_are_drawn(tmp_path: Path, scan_dir: 
     (run / "scan").mkdir(parents=True)
     for item in scan_dir.iterdir():
         os.symlink(item, run / "scan" / item.name)
-    register(run / "scan", run / "scene", mode="homography")
+    save_registered(register(run / "scan", mode="homography"), run / "scene")
     _run_json(run)
     page = _parse(write_report(run))
     text = "".join(page.text)
@@ -492,16 +514,28 @@ def test_homography_registration_footprints_are_drawn(tmp_path: Path, scan_dir: 
 
 @pytest.mark.slow
 def test_footprints_are_the_registrations_own(full_run: Path) -> None:
-    # The figure re-derives where each pass lands from registration.json; it must pick the
-    # very pixels registration took from each pass.
+    # The figure draws the maps registration recorded; they are the very pixels registration
+    # took from each pass.
     record = json.loads((full_run / "scene" / "registration.json").read_text())
-    scan = open_scan(full_run / "scan")
-    maps, footprints, usable = _pass_maps(scan, record)
-    sizes = [(p.raw.lines, p.raw.samples) for p in scan.passes]
-    selection = select_passes(maps, sizes, scan.line_camera.cx, usable)
-    counts = [int((selection == k).sum()) for k in range(len(maps))]
+    maps = RegistrationMaps.load(full_run / "scene")
+    assert maps is not None
+    counts = [int((maps.selection == k).sum()) for k in range(len(maps.footprints))]
     assert counts == record["pixels_per_pass"]
-    assert all(f.any() for f in footprints)
+    assert all(f.any() for f in maps.footprints)
+    assert all((maps.footprints[k] | (maps.selection != k)).all() for k in range(len(counts)))
+
+
+def test_the_report_draws_the_registration_without_registering_again(
+    tmp_path: Path, full_run: Path
+) -> None:
+    # With the passes gone (pruned raw data), a second registration is impossible; the
+    # figure still comes, from what the register stage recorded.
+    run = tmp_path / "pruned"
+    shutil.copytree(full_run, run, ignore=shutil.ignore_patterns("pass_*", "report*"))
+    assert not list((run / "scan").glob("pass_*"))
+    page = _parse(write_report(run))
+    assert "report/registration.png" in page.images
+    assert (run / "report" / "registration.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_pushes_section_draws_refused_plans_and_says_no_push_ran(tmp_path: Path) -> None:
@@ -510,7 +544,7 @@ def test_pushes_section_draws_refused_plans_and_says_no_push_ran(tmp_path: Path)
     run = tmp_path / "nothing-pushed"
     (run / "scan").mkdir(parents=True)
     cv2.imwrite(str(run / "scan" / "tof_rgb.png"), np.full((60, 80, 3), 90, np.uint8))
-    plan = {
+    refused = {
         "target": 7, "status": "no_open_space", "safe": False,
         "reasons": ["no open space within 0.200 m behind the target along 105 deg"],
         "centroid_px": [40.0, 30.0], "direction_deg": 105.0, "volume_m3": 1e-5,
@@ -519,7 +553,7 @@ def test_pushes_section_draws_refused_plans_and_says_no_push_ran(tmp_path: Path)
         "candidate_volumes_m3": [None if k % 5 == 0 else 1e-5 for k in range(24)],
     }  # fmt: skip
     (run / "plan").mkdir()
-    (run / "plan" / "plans.json").write_text(json.dumps({"plans": [plan]}))
+    (run / "plan" / "plans.json").write_text(json.dumps({"plans": [refused]}))
     (run / "push").mkdir()
     note = "0 safe plan(s) for 1 push(es): ran 0"
     (run / "push" / "pushes.json").write_text(json.dumps({"pushes": [], "note": note}))

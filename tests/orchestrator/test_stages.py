@@ -17,7 +17,8 @@ import pytest
 from clutterscope.detectors import Scene, load_scene, save_scene
 from clutterscope.drivers import DriverCommandError, FaultConfig
 from clutterscope.drivers.mock import SimulatedCell
-from clutterscope.orchestrator.cycle import _stages
+from clutterscope.orchestrator.cycle import _acquire
+from clutterscope.orchestrator.cycle._motion import _waypoints
 from clutterscope.orchestrator.cycle._stages import (
     STAGE_FUNCTIONS,
     STAGES,
@@ -25,8 +26,6 @@ from clutterscope.orchestrator.cycle._stages import (
     CycleContext,
     CycleSettings,
     StageError,
-    _report_writer,
-    _waypoints,
     pass_plans,
     run_stage,
 )
@@ -38,8 +37,7 @@ from clutterscope.orchestrator.runs._store import (
     WriterOverflowError,
     list_runs,
 )
-from clutterscope.orchestrator.services._detect import detect as detect_scene
-from clutterscope.orchestrator.services._plan import cell_model_for, load_trajectories
+from clutterscope.orchestrator.services import cell_model_for, detect_file, load_planning
 from clutterscope.perception import open_envi, open_scan
 from clutterscope.planners import (
     PlanStatus,
@@ -313,7 +311,7 @@ async def test_a_disk_slower_than_the_camera_fails_the_scan_with_its_cause(tmp_p
         monkeypatch.setattr(EnviLineWriter, "write", watched)
         monkeypatch.setattr(EnviLineWriter, "_write_line", stuck_disk)
         monkeypatch.setattr(
-            _stages, "EnviLineWriter", functools.partial(EnviLineWriter, max_behind=8)
+            _acquire, "EnviLineWriter", functools.partial(EnviLineWriter, max_behind=8)
         )
         cause = r"scan pass 0: line seq \d+: line writer envi-pass_0 for .*pass_0\.bil is 8 lines"
         with pytest.raises(StageError, match=cause):
@@ -410,7 +408,7 @@ def scored_run(tmp_path) -> RunStore:
     )  # fmt: skip
     run = RunStore.create(tmp_path / "runs", label="scored", config={})
     folder = save_scene(scene, run.path / "scene")
-    detect_scene(load_registry(entry_points=False), folder, out_dir=run.path / "detect", targets=2)
+    detect_file(load_registry(entry_points=False), folder, out_dir=run.path / "detect", targets=2)
     return run
 
 
@@ -423,7 +421,7 @@ async def test_the_plan_stage_checks_every_plan_itself_and_refuses_a_lying_plann
         summary = await run_stage(honest, "plan")
         assert summary["safe"] >= 1
         plans = json.loads((scored_run.path / "plan" / "plans.json").read_text())["plans"]
-        trajectories = load_trajectories(scored_run.path / "plan")
+        planned = load_planning(scored_run.path / "plan")
         model = cell_model_for(
             cell.geometry, joints=cell.arm.joints, rail=cell.rail.position,
             rail_limits=cell.rail.limits,
@@ -433,7 +431,7 @@ async def test_the_plan_stage_checks_every_plan_itself_and_refuses_a_lying_plann
             if plan["safe"]:
                 replanned = PushPlan(
                     plan["target"], PlanStatus.OK, (), (0.0, 0.0), 0.0, 0.0, np.zeros(1),
-                    np.zeros(1), trajectory=trajectories[index],
+                    np.zeros(1), trajectory=planned[index].trajectory,
                 )  # fmt: skip
                 assert check_plan(replanned, SafetyEnvelope(model)).ok
         assert (scored_run.path / "plan" / "plans.png").read_bytes()[:4] == b"\x89PNG"
@@ -538,6 +536,22 @@ async def test_a_full_cycle_scans_registers_detects_plans_pushes_and_measures_ex
             record = record_of(run)
             assert record["stages"][name]["status"] == "completed"
             assert json.loads(json.dumps(summaries[name])) == summaries[name]
+            if name in ("register", "detect"):
+                # Each analysis stage hands its result on in memory, not through the disk:
+                # the next stage never reads this record back.
+                (run.path / ("scene" if name == "register" else "detect")).rename(
+                    run.path / f"{name}-hidden"
+                )
+            if name in ("detect", "plan"):
+                (run.path / f"{'register' if name == 'detect' else 'detect'}-hidden").rename(
+                    run.path / ("scene" if name == "detect" else "detect")
+                )
+        products = ctx.products
+        assert products.registered is not None and products.detection is not None
+        assert products.planning is not None
+        assert [c.to_dict() for c in products.planning.plans] == json.loads(
+            (run.path / "plan" / "plans.json").read_text()
+        )["plans"]
         poses_after = cell.world.poses()
         home_rail, home_pose = cell.geometry.tof_home()
         np.testing.assert_allclose(cell.arm.base_T_tool, home_pose, atol=1e-9)
@@ -572,7 +586,7 @@ async def test_a_full_cycle_scans_registers_detects_plans_pushes_and_measures_ex
     assert results["exposure_change_pct"] == pytest.approx(
         100 * (after - before) / before, abs=1e-3
     )
-    assert (run.path / "report.html").is_file() == (_report_writer() is not None)
+    assert (run.path / "report.html").is_file()
     assert set(results["stage_seconds"]) == set(STAGES) - {"report"}
 
     assert all(EVENT_NAME.match(name) for name, _ in recorder.events)

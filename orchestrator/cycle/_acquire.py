@@ -1,0 +1,506 @@
+"""The acquisition stages: prepare (lamp, references), scan and rescan."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import os
+import shutil
+from collections.abc import AsyncIterator
+from contextlib import aclosing, asynccontextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from clutterscope.core import (
+    SCAN_FILES,
+    PassPlan,
+    cameras_document,
+    tof_entry,
+)
+from clutterscope.drivers import (
+    PushbroomLine,
+    TofFrame,
+)
+from clutterscope.perception import open_envi
+
+from ..runs import (
+    EnviLineWriter,
+    WriterOverflowError,
+    jsonable,
+    write_json_atomic,
+)
+from ._context import (
+    _ARM_DRIFT,
+    CycleContext,
+    FloatArray,
+    StageError,
+    go_home,
+    move_arm,
+    move_rail,
+    operation,
+    pass_plans,
+    solve_ik,
+    unwrap_group,
+)
+from ._truth import PassTruthSource
+
+# The white reference must be clearly brighter than the dark one; less means the lamp is off
+# or the tile is not under the camera (12-bit counts).
+_WHITE_MIN_SIGNAL = 100.0
+# Extra exposures of travel on the white sweep, so it yields `reference_lines` lines before
+# the rail stops.
+_WHITE_SPARE_LINES = 4
+
+
+@dataclass
+class _Sweep:
+    """What one sweep recorded (no counts: those went to the writer)."""
+
+    seq: list[int] = field(default_factory=list)
+    timestamps: list[float] = field(default_factory=list)
+    rail_positions: list[float] = field(default_factory=list)
+    poses: list[FloatArray] = field(default_factory=list)
+
+
+async def _sweep(
+    ctx: CycleContext,
+    writer: EnviLineWriter,
+    *,
+    rail_end: float,
+    speed: float,
+    what: str,
+    max_lines: int | None = None,
+    poses: bool = True,
+) -> _Sweep:
+    """Sweep the rail to `rail_end` at `speed` while the pushbroom's lines go to `writer`.
+
+    Each line is written as it arrives; with `poses`, its pose is taken from its rail
+    position and the arm's flange pose. The arm holds still during a sweep: its pose is read
+    at the start and checked again at the end. With `max_lines`, the stream is closed once
+    that many lines are in and the rail completes its move.
+
+    Raises:
+        StageError: On a sequence gap or repeat, a line that breaks the contract, a writer
+            that fell too far behind the camera (a slow disk), or an arm that moves during
+            the sweep.
+    """
+    rail, pushbroom, arm = ctx.drivers.rail, ctx.drivers.pushbroom, ctx.drivers.arm
+    s = ctx.settings
+    record = _Sweep()
+    if arm.moving:
+        raise StageError(f"{what}: the arm is moving; a sweep needs it still")
+    flange = np.array(arm.base_T_tool, dtype=np.float64)
+
+    def take(line: PushbroomLine) -> None:
+        if record.seq and line.seq != record.seq[-1] + 1:
+            kind = "repeat" if line.seq <= record.seq[-1] else "gap"
+            raise StageError(
+                f"{what}: pushbroom line sequence {kind}: seq {line.seq} after "
+                f"{record.seq[-1]} (line {len(record.seq)}); lines were lost or duplicated"
+            )
+        try:
+            line.validate()
+            writer.write(line.counts)
+        except (ValueError, WriterOverflowError) as exc:
+            raise StageError(f"{what}: line seq {line.seq}: {exc}") from exc
+        record.seq.append(int(line.seq))
+        record.timestamps.append(float(line.timestamp))
+        record.rail_positions.append(float(line.rail_position))
+        if poses:
+            record.poses.append(ctx.geometry.world_T_camera(line.rail_position, flange))
+
+    async def collect() -> None:
+        async with aclosing(pushbroom.lines(timeout=s.line_timeout)) as stream:
+            async for line in stream:
+                take(line)
+                if max_lines is not None and len(record.seq) >= max_lines:
+                    break
+
+    travel = abs(rail_end - rail.position)
+    ctx.commanded(pushbroom)
+    ctx.commanded(rail)
+    try:
+        async with asyncio.TaskGroup() as group:
+            group.create_task(collect())
+            group.create_task(
+                rail.move_to(rail_end, speed, timeout=travel / speed + s.sweep_margin)
+            )
+    except BaseExceptionGroup as failure:
+        raise unwrap_group(failure) from None
+    drift = np.abs(np.asarray(arm.base_T_tool, dtype=np.float64) - flange).max()
+    if drift > _ARM_DRIFT:
+        raise StageError(
+            f"{what}: the arm's flange pose changed by {drift:.2e} during the sweep; "
+            "the line poses are not known"
+        )
+    return record
+
+
+@asynccontextmanager
+async def _line_writer(
+    header: Path, wavelengths: npt.ArrayLike, *, description: str
+) -> AsyncIterator[EnviLineWriter]:
+    """An `EnviLineWriter` closed in a worker thread.
+
+    Closing waits for the writer's thread to drain its queue (up to 90 MB of lines) and
+    fsyncs a pass of ~160 MB: 60-130 ms that kept the daemon's loop from answering `status`
+    in SCANNING (benchmarks/bench_soak.py --loop-debug).
+    """
+    writer = EnviLineWriter(header, wavelengths, description=description)
+    try:
+        yield writer
+    finally:
+        await asyncio.to_thread(writer.close)
+
+
+def _write_rgb(path: Path, rgb: npt.NDArray[np.uint8]) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[:, :, ::-1])):
+        raise StageError(f"{path}: could not write the image")
+
+
+def _write_mask(path: Path, mask: npt.NDArray[np.bool_]) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255):
+        raise StageError(f"{path}: could not write the mask")
+
+
+def _save_npy(path: Path, array: npt.NDArray[Any]) -> None:
+    """`np.save` via a temporary file and a rename, so a reader never sees half a file."""
+    temp = path.with_name(f".{path.name}.tmp")
+    with open(temp, "wb") as handle:
+        np.save(handle, array)
+    os.replace(temp, path)
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    target.unlink(missing_ok=True)
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
+# --- 1. prepare -----------------------------------------------------------------------------
+
+
+async def prepare(ctx: CycleContext) -> dict[str, Any]:
+    """Lamp on and warm, rail homed, arm home, fresh dark and white references in scan/.
+
+    Raises:
+        StageError: If the white reference is no brighter than the dark one, or a pose is
+            out of reach.
+        DriverError: From the devices (timeouts included).
+    """
+    d, s = ctx.drivers, ctx.settings
+    scan_dir = ctx.run.subdir("scan")
+    wavelengths = d.pushbroom.wavelengths
+    with operation(ctx, "prepare.lamp") as info:
+        ctx.commanded(d.lamp)
+        await d.lamp.ensure_on(timeout=s.move_timeout)
+        await d.lamp.wait_for_warm(timeout=s.warm_timeout)
+        info["warm_fraction"] = d.lamp.state.warm_fraction
+    with operation(ctx, "prepare.home"):
+        ctx.commanded(d.rail)
+        await d.rail.home(timeout=s.move_timeout)
+        await go_home(ctx)
+
+    with operation(ctx, "prepare.dark", lines=s.reference_lines) as info:
+        ctx.commanded(d.pushbroom)
+        dark = await d.pushbroom.dark_reference(s.reference_lines, timeout=s.move_timeout)
+        if dark.ndim != 3 or dark.shape[0] != s.reference_lines:
+            raise StageError(
+                f"dark reference: shape {dark.shape}, expected {s.reference_lines} lines"
+            )
+        async with _line_writer(
+            scan_dir / SCAN_FILES.dark, wavelengths, description="dark reference, shutter closed"
+        ) as writer:
+            writer.write_block(dark)
+        dark_mean = float(await asyncio.to_thread(dark.mean))
+        del dark
+        info["mean_counts"] = dark_mean
+
+    with operation(ctx, "prepare.white", lines=s.reference_lines) as info:
+        white = await _white_reference(ctx, scan_dir / SCAN_FILES.white, wavelengths)
+        info.update(white)
+    if white["mean_counts"] - dark_mean < _WHITE_MIN_SIGNAL:
+        raise StageError(
+            f"the white reference ({white['mean_counts']:.0f} counts) is not brighter than the "
+            f"dark one ({dark_mean:.0f}): is the lamp on and the tile at {s.white_tile} m?"
+        )
+    with operation(ctx, "prepare.home"):
+        await go_home(ctx)
+    summary = {
+        "lamp_warm_fraction": round(d.lamp.state.warm_fraction, 6),
+        "dark": {"file": "scan/dark.hdr", "lines": s.reference_lines, "mean_counts": dark_mean},
+        "white": {"file": "scan/white.hdr", **white},
+    }
+    ctx.run.stage_completed("prepare", **summary)
+    return jsonable(summary)  # type: ignore[no-any-return]
+
+
+async def _white_reference(
+    ctx: CycleContext, header: Path, wavelengths: FloatArray
+) -> dict[str, Any]:
+    """Sweep slowly over the white tile, keeping `reference_lines` lines."""
+    s, geometry = ctx.settings, ctx.geometry
+    period = ctx.line_intrinsics.line_period
+    x, y = s.white_tile
+    half = s.white_sweep / 2.0
+    n = s.reference_lines
+    speed = s.white_sweep / ((n + _WHITE_SPARE_LINES) * period)
+    # The camera held over the tile as for a pass: the flange pose from the pass geometry.
+    pose = geometry.scan_pose(
+        PassPlan(x=x, y_start=y + half, n_lines=2, height=s.scan_height, speed=speed)
+    )
+    rail_end = geometry.rail_position_for_base_y(y - half)
+    q = solve_ik(ctx, pose.base_T_tool, ctx.drivers.arm.joints, "the white reference pose")
+    await move_arm(ctx, q)
+    await move_rail(ctx, pose.rail_start)
+    async with _line_writer(
+        header, wavelengths, description="white reference over the Spectralon tile"
+    ) as writer:
+        record = await _sweep(
+            ctx,
+            writer,
+            rail_end=rail_end,
+            speed=speed,
+            what="white reference",
+            max_lines=n,
+            poses=False,
+        )
+    got = len(record.seq)
+    # The reference is a mean over lines: fewer than asked (a camera whose frames come slower
+    # than its line period, as a split simulated node on a loaded machine) is noisier, not
+    # wrong. Too few to average is a fault.
+    if got < max(2, n // 4):
+        raise StageError(f"white reference: the sweep over the tile gave {got} lines of {n}")
+    if got < n:
+        ctx.run.add_event("short_reference", f"white reference: {got} lines of {n} over the tile")
+    mean = await asyncio.to_thread(_mean_counts, header)
+    return {
+        "lines": got,
+        "mean_counts": mean,
+        "rail_speed": speed,
+        "camera_y": [y + half, y - half],
+    }
+
+
+def _mean_counts(header: Path) -> float:
+    raw = open_envi(header)
+    return float(raw.mean_line().mean())
+
+
+# --- 2. scan --------------------------------------------------------------------------------
+
+
+async def scan(ctx: CycleContext) -> dict[str, Any]:
+    """The ToF frame from home and every pass into scan/, with cameras.json and truth/.
+
+    Raises:
+        StageError: On a line-stream gap or repeat, a pass of fewer than two lines, an
+            unreachable scan pose, or missing references (run `prepare` first).
+        DriverError: From the devices.
+    """
+    folder = ctx.run.subdir("scan")
+    summary = await _scan_into(ctx, folder, stage="scan")
+    if summary.get("visible_anomaly_pixels") is not None:
+        ctx.run.set_results(exposed_before_px=summary["visible_anomaly_pixels"])
+    ctx.run.stage_completed("scan", **summary)
+    return summary
+
+
+async def _tof_into(
+    ctx: CycleContext, folder: Path, *, stage: str
+) -> tuple[TofFrame, dict[str, Any]]:
+    """Home, capture the ToF frame into `folder`; its truth into `folder`/truth/."""
+    d, s = ctx.drivers, ctx.settings
+    with operation(ctx, f"{stage}.tof") as info:
+        await go_home(ctx)
+        ctx.commanded(d.tof)
+        frame = await d.tof.capture(timeout=s.move_timeout)
+        try:
+            frame.validate()
+        except ValueError as exc:
+            raise StageError(f"ToF frame: {exc}") from exc
+        _write_rgb(folder / SCAN_FILES.tof_rgb, frame.rgb)
+        depth = np.where(np.isfinite(frame.depth), frame.depth, 0.0).astype(np.float32)
+        _save_npy(folder / SCAN_FILES.tof_depth, depth)
+        tof = tof_entry(frame.intrinsics, frame.world_T_camera)
+        info["no_return_fraction"] = float(np.mean(depth <= 0))
+        if ctx.truth is not None:
+            truth = await ctx.truth.tof_truth(frame.world_T_camera, frame.intrinsics)
+            truth_dir = folder / SCAN_FILES.truth
+            truth_dir.mkdir(exist_ok=True)
+            _write_mask(truth_dir / SCAN_FILES.tof_anomaly_mask, truth.anomaly_mask)
+            _save_npy(truth_dir / SCAN_FILES.tof_object_ids, truth.object_ids)
+            described = await ctx.truth.describe()
+            tof["visible_anomaly_pixels"] = truth.anomaly_pixels
+            tof["scenario"] = described.get("scenario")
+            tof["seed"] = described.get("seed")
+            info["visible_anomaly_pixels"] = truth.anomaly_pixels
+    return frame, tof
+
+
+async def _scan_into(ctx: CycleContext, folder: Path, *, stage: str) -> dict[str, Any]:
+    d, s = ctx.drivers, ctx.settings
+    for reference in (SCAN_FILES.dark, SCAN_FILES.white):
+        if not (folder / reference).is_file():
+            raise StageError(f"{folder / reference}: no reference; run the prepare stage first")
+    _clear_scan(folder)
+    frame, tof = await _tof_into(ctx, folder, stage=stage)
+    scenario, seed = tof.pop("scenario", None), tof.pop("seed", None)
+    visible = tof.pop("visible_anomaly_pixels", None)
+    if scenario is not None and ctx.run.record.get("scenario") is None:
+        ctx.run.set_scenario(str(scenario), int(seed or 0))
+
+    cameras = cameras_document(
+        tof,
+        line_camera=ctx.line_intrinsics,
+        wavelengths=d.pushbroom.wavelengths,
+        poses="measured",
+        passes=[],
+    )
+    cameras["warm_fraction"] = d.lamp.state.warm_fraction
+    if scenario is not None:
+        cameras.update(scenario=scenario, seed=seed, visible_anomaly_pixels=visible)
+    want_uv = s.registration_truth and isinstance(ctx.truth, PassTruthSource)
+    uv_files: list[dict[str, Any]] = []
+    plans = pass_plans(s, ctx.seed, line_period=ctx.line_intrinsics.line_period)
+    lines: list[int] = []
+    for k, plan in enumerate(plans):
+        if k:
+            await ctx.checkpoint(f"{stage}.pass")
+        with operation(ctx, f"{stage}.pass", index=k, planned_lines=plan.n_lines) as info:
+            meta = await _one_pass(ctx, folder, k, plan, stage)
+            info["lines"] = meta["lines"]
+            lines.append(meta["lines"])
+            if want_uv:
+                assert isinstance(ctx.truth, PassTruthSource)
+                uv = await ctx.truth.pass_tof_uv(
+                    meta["world_T_camera"], ctx.line_intrinsics, frame.world_T_camera,
+                    frame.intrinsics,
+                )  # fmt: skip
+                uv_file = folder / SCAN_FILES.truth / SCAN_FILES.pass_truth(k, "tof_uv")
+                await asyncio.to_thread(_save_npy, uv_file, uv)
+                uv_files.append(SCAN_FILES.truth_index_entry(k, ("tof_uv",)))
+            cameras["pushbroom"]["passes"].append(meta)
+            # Rewritten after every pass: a killed run's folder describes the passes it holds.
+            cameras_file = folder / SCAN_FILES.cameras
+            await asyncio.to_thread(write_json_atomic, cameras_file, cameras, indent=None)
+    if want_uv:
+        write_json_atomic(folder / SCAN_FILES.truth / SCAN_FILES.truth_index, {"passes": uv_files})
+    with operation(ctx, f"{stage}.home"):
+        await go_home(ctx)
+    return jsonable(  # type: ignore[no-any-return]
+        {
+            "folder": folder.name,
+            "passes": len(plans),
+            "lines": lines,
+            "poses": "measured",
+            "visible_anomaly_pixels": visible,
+            "pass_truth": want_uv,
+        }
+    )
+
+
+def _clear_scan(folder: Path) -> None:
+    """Remove what an earlier attempt at this scan left (its references stay)."""
+    for path in folder.iterdir():
+        if path.name == SCAN_FILES.truth and path.is_dir():
+            shutil.rmtree(path)
+        elif path.name == SCAN_FILES.cameras or SCAN_FILES.is_pass_file(path.name):
+            path.unlink()
+
+
+async def _one_pass(
+    ctx: CycleContext, folder: Path, k: int, plan: PassPlan, stage: str
+) -> dict[str, Any]:
+    d, geometry = ctx.drivers, ctx.geometry
+    pose = geometry.scan_pose(plan)
+    q = solve_ik(ctx, pose.base_T_tool, d.arm.joints, f"pass {k}'s scan pose")
+    await move_arm(ctx, q)
+    await move_rail(ctx, pose.rail_start)
+    async with _line_writer(
+        folder / SCAN_FILES.pass_header(k),
+        d.pushbroom.wavelengths,
+        description=f"raw pass {k} ({stage})",
+    ) as writer:
+        record = await _sweep(
+            ctx, writer, rail_end=pose.rail_end, speed=plan.speed, what=f"{stage} pass {k}"
+        )
+    if len(record.seq) < 2:
+        raise StageError(
+            f"{stage} pass {k}: {len(record.seq)} lines arrived; a pass needs at least two"
+        )
+    return {
+        **dataclasses.asdict(plan),
+        "lines": len(record.seq),
+        "seq": [record.seq[0], record.seq[-1]],
+        "rail_start": pose.rail_start,
+        "rail_end": pose.rail_end,
+        # The rail's own readback at mid-exposure (m of rail travel), one per line.
+        "rail_positions": record.rail_positions,
+        "timestamps": record.timestamps,
+        "world_T_camera": [p.tolist() for p in record.poses],
+    }
+
+
+# --- 7. rescan ------------------------------------------------------------------------------
+
+
+async def rescan(ctx: CycleContext) -> dict[str, Any]:
+    """The after-action scan into rescan/ and the change in exposed anomaly pixels.
+
+    ``"full"`` repeats the scan (ToF frame and every pass, with this cycle's references
+    linked from scan/) but does not register it; ``"tof"`` captures the ToF frame only.
+
+    Raises:
+        StageError: As `scan` does.
+    """
+    s = ctx.settings
+    folder = ctx.run.subdir("rescan")
+    if s.rescan == "full":
+        for reference in (SCAN_FILES.dark, SCAN_FILES.white):
+            for suffix in (".hdr", ".bil"):
+                source = (ctx.run.path / "scan" / reference).with_suffix(suffix)
+                if not source.is_file():
+                    raise StageError(f"{source}: no reference; run the prepare stage first")
+                _link_or_copy(source, folder / source.name)
+        summary = await _scan_into(ctx, folder, stage="rescan")
+        after = summary.get("visible_anomaly_pixels")
+    else:
+        _frame, tof = await _tof_into(ctx, folder, stage="rescan")
+        after = tof.pop("visible_anomaly_pixels", None)
+        tof.pop("scenario", None)
+        tof.pop("seed", None)
+        write_json_atomic(
+            folder / SCAN_FILES.cameras, {"tof": tof, "visible_anomaly_pixels": after}
+        )
+        summary = {"folder": folder.name, "passes": 0, "visible_anomaly_pixels": after}
+    summary["mode"] = s.rescan
+    before = ctx.run.results.get("exposed_before_px")
+    change = None
+    if after is not None:
+        if before is None:
+            ctx.run.add_event(
+                "rescan.no_before", "no exposure measured before the pushes; no change computed"
+            )
+        elif before == 0:
+            ctx.run.add_event(
+                "rescan.no_change",
+                "no anomaly pixel was exposed before the pushes: the change is undefined",
+                exposed_after_px=after,
+            )
+        else:
+            change = round(100.0 * (after - before) / before, 3)
+        ctx.run.set_results(exposed_after_px=after, exposure_change_pct=change)
+    summary.update(exposed_before_px=before, exposed_after_px=after, exposure_change_pct=change)
+    ctx.run.stage_completed("rescan", **summary)
+    return jsonable(summary)  # type: ignore[no-any-return]

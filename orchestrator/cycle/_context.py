@@ -1,0 +1,260 @@
+"""What every stage works with: the cell's devices, the context, and the motion helpers."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import logging
+from collections.abc import Awaitable, Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from clutterscope.core import (
+    DEFAULT_LINE_CAMERA,
+    HOME_JOINTS,
+    CellGeometry,
+    LineCamera,
+    PassPlan,
+)
+from clutterscope.drivers import (
+    Arm,
+    IkStatus,
+    Lamp,
+    Pushbroom,
+    Rail,
+    Tof,
+    Ur3eKinematics,
+)
+from clutterscope.perception import RegisteredScene
+from clutterscope.plugins import PluginRegistry
+
+from ..config import CycleSettings
+from ..runs import (
+    RunStore,
+    jsonable,
+)
+from ..services import (
+    Detection,
+    Planning,
+)
+from ._truth import TruthSource
+
+logger = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+# Largest change of the flange pose (m, and rotation matrix entries) during a sweep.
+_ARM_DRIFT = 1e-5
+
+
+class StageError(RuntimeError):
+    """A stage cannot do its work: an inconsistent stream, an unreachable pose, no data."""
+
+
+@dataclass
+class CellDrivers:
+    """The five devices of a cell, each satisfying its kind's Protocol."""
+
+    lamp: Lamp
+    rail: Rail
+    pushbroom: Pushbroom
+    tof: Tof
+    arm: Arm
+
+    def items(self) -> list[tuple[str, object]]:
+        """``(kind, device)`` pairs in connect order."""
+        return [(f.name, getattr(self, f.name)) for f in dataclasses.fields(self)]
+
+
+async def _no_checkpoint(where: str) -> None:
+    del where
+
+
+def _no_commanded(device: object) -> None:
+    del device
+
+
+def _no_emit(name: str, payload: dict[str, Any]) -> None:
+    del name, payload
+
+
+@dataclass
+class StageProducts:
+    """What this cycle's analysis stages produced, handed to the next stage in memory.
+
+    The run folder holds the durable record of the same results; a stage run on its own whose
+    predecessor ran elsewhere (a test, a replay of a run folder) reads its input from there.
+
+    Attributes:
+        registered: The register stage's scene, truth and pass maps.
+        detection: The detect stage's scores and push targets.
+        planning: The plan stage's checked plans.
+    """
+
+    registered: RegisteredScene | None = None
+    detection: Detection | None = None
+    planning: Planning | None = None
+
+
+@dataclass
+class CycleContext:
+    """Everything a stage works with.
+
+    Attributes:
+        drivers: The cell's devices.
+        geometry: The cell's calibration (`CellGeometry` for the simulated cell).
+        registry: Plugin registry; detector and planner are looked up by name.
+        settings: What the cycle does.
+        run: The run's store.
+        truth: Ground truth when the cell is simulated, else None.
+        seed: Seed of the pass-length variation (`pass_plans`).
+        checkpoint: Awaited at every safe point inside a stage with where it is
+            ("scan.pass", "push"); the runner pauses or raises there.
+        commanded: Called with each device before it is commanded (the stop backstop).
+        emit: Progress events ``(name, payload)``.
+        kinematics: The arm's kinematics (IK of scan and home poses).
+        line_intrinsics: The pushbroom's calibration, for cameras.json and the line period.
+        products: What the analysis stages have produced so far.
+    """
+
+    drivers: CellDrivers
+    geometry: CellGeometry
+    registry: PluginRegistry
+    settings: CycleSettings
+    run: RunStore
+    truth: TruthSource | None = None
+    seed: int = 0
+    checkpoint: Callable[[str], Awaitable[None]] = _no_checkpoint
+    commanded: Callable[[object], None] = _no_commanded
+    emit: Callable[[str, dict[str, Any]], None] = _no_emit
+    kinematics: Ur3eKinematics = field(default_factory=Ur3eKinematics)
+    line_intrinsics: LineCamera = DEFAULT_LINE_CAMERA
+    products: StageProducts = field(default_factory=StageProducts)
+
+
+def pass_plans(
+    settings: CycleSettings, seed: int = 0, *, line_period: float | None = None
+) -> list[PassPlan]:
+    """The cycle's pass plans, in the style of `clutterscope.sim.default_passes`.
+
+    `settings.passes` passes `pass_spacing` apart across the track, centred on
+    `pass_centre_x`, each from `scan_y_start` towards `scan_y_end` at `scan_speed`; pass
+    lengths vary by up to +/- 10 lines (the paper's section 4.3), drawn from `seed`. With the
+    default settings these are exactly ``default_passes(seed)``.
+
+    Raises:
+        ValueError: If the scan is too short for a pass of two lines.
+    """
+    period = DEFAULT_LINE_CAMERA.line_period if line_period is None else line_period
+    rng = np.random.default_rng(seed + 7)
+    nominal = round((settings.scan_y_start - settings.scan_y_end) / (settings.scan_speed * period))
+    if nominal - 10 < 2:
+        raise ValueError(
+            f"a pass of {settings.scan_y_start - settings.scan_y_end:.3f} m at "
+            f"{settings.scan_speed} m/s has {nominal} lines; too short for the +/- 10 line "
+            "variation"
+        )
+    offsets = np.arange(settings.passes) - (settings.passes - 1) / 2
+    return [
+        PassPlan(
+            x=round(settings.pass_centre_x + settings.pass_spacing * float(offset), 9),
+            y_start=settings.scan_y_start,
+            n_lines=nominal + int(rng.integers(-10, 11)),
+            height=settings.scan_height,
+            speed=settings.scan_speed,
+            line_period=period,
+        )
+        for offset in offsets
+    ]
+
+
+# --- helpers --------------------------------------------------------------------------------
+
+
+def emit_event(ctx: CycleContext, name: str, payload: dict[str, Any]) -> None:
+    try:
+        ctx.emit(name, jsonable(payload))
+    except Exception:  # observers never affect the cycle (docs/architecture.md, "Contracts")
+        logger.exception("progress observer failed on %s", name)
+
+
+@contextmanager
+def operation(ctx: CycleContext, name: str, **payload: Any) -> Iterator[dict[str, Any]]:
+    """Emit ``<name>.started``, then ``.completed`` with what the block added, or ``.failed``."""
+    emit_event(ctx, f"{name}.started", payload)
+    info: dict[str, Any] = dict(payload)
+    try:
+        yield info
+    except BaseException as exc:
+        emit_event(ctx, f"{name}.failed", {**payload, "cause": cause(exc)})
+        raise
+    emit_event(ctx, f"{name}.completed", info)
+
+
+def cause(exc: BaseException) -> str:
+    if isinstance(exc, asyncio.CancelledError):
+        return "cancelled"
+    return f"{type(exc).__name__}: {exc}"
+
+
+def solve_ik(
+    ctx: CycleContext, base_T_tool: FloatArray, seed: npt.ArrayLike, what: str
+) -> FloatArray:
+    result = ctx.kinematics.inverse(base_T_tool, seed)
+    if not result.ok:
+        where = np.round(np.asarray(base_T_tool)[:3, 3], 4).tolist()
+        why = "joint limits" if result.status is IkStatus.JOINT_LIMITS else result.status.value
+        raise StageError(f"{what}: no IK solution for the flange at {where} m ({why})")
+    return np.asarray(result.q, dtype=np.float64)
+
+
+def home_pose(ctx: CycleContext) -> tuple[float, FloatArray]:
+    """Rail position and joints of the ToF home pose."""
+    rail, pose = ctx.geometry.tof_home()
+    return rail, solve_ik(ctx, pose, HOME_JOINTS, "the ToF home pose")
+
+
+async def move_arm(ctx: CycleContext, q: npt.ArrayLike) -> None:
+    arm = ctx.drivers.arm
+    ctx.commanded(arm)
+    await arm.move_joints(q, ctx.settings.joint_speed, timeout=ctx.settings.move_timeout)
+
+
+async def move_rail(ctx: CycleContext, position: float, speed: float | None = None) -> None:
+    rail = ctx.drivers.rail
+    ctx.commanded(rail)
+    await rail.move_to(
+        float(position),
+        ctx.settings.move_speed if speed is None else speed,
+        timeout=ctx.settings.move_timeout,
+    )
+
+
+async def go_home(ctx: CycleContext) -> None:
+    """Arm first (it folds up over the table), then the rail, to the ToF home pose."""
+    rail, q = home_pose(ctx)
+    await move_arm(ctx, q)
+    await move_rail(ctx, rail)
+
+
+def unwrap_group(group: BaseExceptionGroup[BaseException]) -> BaseException:
+    """The one exception of a task group's failure, or a `StageError` naming them all."""
+    leaves: list[BaseException] = []
+
+    def walk(exc: BaseException) -> None:
+        if isinstance(exc, BaseExceptionGroup):
+            for inner in exc.exceptions:
+                walk(inner)
+        else:
+            leaves.append(exc)
+
+    walk(group)
+    if len(leaves) == 1:
+        return leaves[0]
+    error = StageError("; ".join(cause(e) for e in leaves))
+    error.__cause__ = group
+    return error
