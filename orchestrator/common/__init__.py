@@ -12,6 +12,7 @@ from ._errors import (
     RequestTimeout,
     TransitionError,
 )
+from ._lazy import lazy_exports
 from ._memory import (
     release_free_memory,
     tune_allocator,
@@ -46,6 +47,7 @@ __all__ = [
     "Transition",
     "TransitionError",
     "InputError",
+    "lazy_exports",
     "release_free_memory",
     "tune_allocator",
 ]
