@@ -3,8 +3,9 @@
 The bottom layer (numpy and the standard library only, no I/O library, no event loop): the
 `Scene` contract and the push `Target`, the ToF camera's pinhole `CameraIntrinsics` and the
 pushbroom `LineCamera`, the cell's layout, cameras and fixed frames (`CellGeometry`,
-`PassPlan`), the UR3e's tables, the scan and scene folder format, and `ClutterscopeError`,
-the base of every package's errors.
+`PassPlan`), the UR3e's tables, the scan and scene folder format, `ClutterscopeError`, the
+base of every package's errors, and the checks of the optional dependencies (the extras
+`clutterscope[sim]` and `clutterscope[ae]`: `require_installed`, `MissingDependencyError`).
 """
 
 from ._camera import DOWN_R, CameraIntrinsics, LineCamera, look_down_pose
@@ -18,7 +19,7 @@ from ._cell import (
     PassPlan,
     ScanPose,
 )
-from ._errors import ClutterscopeError, FormatError
+from ._errors import ClutterscopeError, FormatError, MissingDependencyError
 from ._folders import (
     SCAN_FILES,
     SCENE_FILES,
@@ -35,6 +36,7 @@ from ._folders import (
     scene_manifest,
     tof_entry,
 )
+from ._optional import is_installed, optional_dependency, require_installed
 from ._scene import Scene, SceneError, Target, check_array
 from ._ur3e import (
     ELBOW,
@@ -73,6 +75,7 @@ __all__ = [
     "FormatError",
     "Joints6",
     "LineCamera",
+    "MissingDependencyError",
     "PassPlan",
     "ScanCameras",
     "ScanFiles",
@@ -85,11 +88,14 @@ __all__ = [
     "check_data_size",
     "dh_frames",
     "header_wavelengths",
+    "is_installed",
     "look_down_pose",
+    "optional_dependency",
     "parse_cameras",
     "raw_header",
     "read_json_object",
     "read_scene_manifest",
+    "require_installed",
     "scene_manifest",
     "tof_entry",
 ]
