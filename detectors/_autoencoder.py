@@ -7,13 +7,15 @@ them; the anomaly score is the mean absolute reconstruction error. Spectra are s
 per band with the training pixels' statistics first, so every band counts by its own spread
 (a reconstruction error is then in units of the pure class's standard deviation).
 
-torch is imported inside the functions: the detectors package must import without it.
+torch is imported inside the functions: the detectors package must import without it, and
+torch comes with the extra `clutterscope[ae]`. Without torch, `require_torch` and every function
+that needs it raise `MissingDependencyError`, whose message says to install that extra.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -21,13 +23,31 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from clutterscope.core import optional_dependency, require_installed
+
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["AutoencoderModel", "TrainingReport", "load_model", "train_autoencoder"]
+__all__ = ["AutoencoderModel", "TrainingReport", "load_model", "require_torch", "train_autoencoder"]
 
 _SCORE_BATCH = 65536
 _FORMAT = "clutterscope-autoencoder"
+_TORCH_EXTRA = "ae"  # the extra of the distribution that installs torch
+_NEEDS_TORCH = "the kmeans-ae detector"
+
+
+def require_torch() -> None:
+    """Check, without importing it, that torch is installed.
+
+    Raises:
+        MissingDependencyError: If it is not; the message says ``pip install 'clutterscope[ae]'``.
+    """
+    require_installed(["torch"], extra=_TORCH_EXTRA, feature=_NEEDS_TORCH)
+
+
+def _importing_torch() -> AbstractContextManager[None]:
+    """Around ``import torch``: a failed import becomes `MissingDependencyError`."""
+    return optional_dependency("torch", extra=_TORCH_EXTRA, feature=_NEEDS_TORCH)
 
 
 @dataclass(frozen=True)
@@ -76,7 +96,8 @@ class AutoencoderModel:
 
     def score(self, spectra: npt.NDArray[np.floating]) -> npt.NDArray[np.float32]:
         """Mean absolute reconstruction error of each (N, B) spectrum, standardised units."""
-        import torch
+        with _importing_torch():
+            import torch
 
         out = np.empty(len(spectra), dtype=np.float32)
         mean = torch.from_numpy(self.mean)
@@ -93,7 +114,8 @@ class AutoencoderModel:
 
     def save(self, path: str | Path) -> None:
         """Write weights, standardisation and architecture to one file (torch.save)."""
-        import torch
+        with _importing_torch():
+            import torch
 
         torch.save(
             {
@@ -113,7 +135,8 @@ def load_model(path: str | Path) -> AutoencoderModel:
     Raises:
         ValueError: If the file is not such a model.
     """
-    import torch
+    with _importing_torch():
+        import torch
 
     try:
         saved = torch.load(str(path), map_location="cpu", weights_only=True)
@@ -150,7 +173,8 @@ def train_autoencoder(
     batch order come from generators seeded with it, inside `torch.random.fork_rng` so the
     caller's global RNG state is left alone.
     """
-    import torch
+    with _importing_torch():
+        import torch
 
     spectra = np.asarray(spectra, dtype=np.float32)
     n, bands = spectra.shape
@@ -221,7 +245,8 @@ def _single_thread() -> Iterator[None]:
     thread saves nothing per step, and when the cores are busy with other work its
     synchronisation makes each step several times slower (measured 5 ms vs 32 ms per step).
     """
-    import torch
+    with _importing_torch():
+        import torch
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -232,7 +257,8 @@ def _single_thread() -> Iterator[None]:
 
 
 def _network(bands: int, hidden: int, latent: int) -> torch.nn.Module:
-    import torch
+    with _importing_torch():
+        import torch
 
     layers: list[torch.nn.Module] = []
     widths = [bands, hidden, latent] if hidden else [bands, latent]

@@ -33,7 +33,13 @@ import numpy.typing as npt
 
 from clutterscope.core import Scene, SceneError
 
-from ._autoencoder import AutoencoderModel, TrainingReport, load_model, train_autoencoder
+from ._autoencoder import (
+    AutoencoderModel,
+    TrainingReport,
+    load_model,
+    require_torch,
+    train_autoencoder,
+)
 from ._base import BaseDetector
 from ._prelabel import MNF, PAPER_PURITY_WEIGHT, fit_mnf, kmeans_prelabels, pure_superpixels
 from ._regions import colour_image, superpixels
@@ -118,8 +124,26 @@ class KMeansAutoencoderDetector(BaseDetector):
         self.model = model
         self.random_state = random_state
 
+    @classmethod
+    def check_dependencies(cls) -> None:
+        """Check that torch, which the autoencoder needs, is installed (without importing it).
+
+        The class itself imports without torch, so the plugin registry always lists it; the
+        registry calls this when `kmeans-ae` is asked for, and `fit` calls it first.
+
+        Raises:
+            MissingDependencyError: If torch is not installed; the message says
+                ``pip install 'clutterscope[ae]'``.
+        """
+        require_torch()
+
     def fit(self, scene: Scene) -> Self:
-        """Pre-label the scene (unless ablated) and train, or load, the autoencoder."""
+        """Pre-label the scene (unless ablated) and train, or load, the autoencoder.
+
+        Raises:
+            MissingDependencyError: If torch is not installed (``clutterscope[ae]``).
+        """
+        self.check_dependencies()
         self._check_params()
         self.stages_: dict[str, npt.NDArray[Any]] = {}
         self.timings_: dict[str, float] = {}

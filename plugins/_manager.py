@@ -6,6 +6,11 @@ that fails to import, declares a hook clutterscope does not know, raises from a 
 something that is not a list of suitable classes is recorded as broken, with its distribution
 name and the error, and skipped: the other plugins keep working. Two plugins offering the same
 kind and name are a conflict: asking for that name raises `PluginConflictError` naming both.
+
+A class whose optional dependencies may be missing (the built-in `kmeans-ae` without torch)
+is still listed; it may define a classmethod `check_dependencies()` that raises
+`clutterscope.core.MissingDependencyError`, and asking for it then raises
+`PluginUnavailableError` with that error's message (which names the extra to install).
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from typing import Any, Literal
 
 import pluggy
 
-from clutterscope.core import ClutterscopeError
+from clutterscope.core import ClutterscopeError, MissingDependencyError
 
 from . import _builtin, hookspecs
 
@@ -33,6 +38,7 @@ __all__ = [
     "PluginInfo",
     "PluginKind",
     "PluginRegistry",
+    "PluginUnavailableError",
     "UnknownPluginError",
     "get_plugin_manager",
     "load_registry",
@@ -66,6 +72,14 @@ class UnknownPluginError(PluginError):
 
 class PluginConflictError(PluginError):
     """Two or more plugins offer the same kind and name."""
+
+
+class PluginUnavailableError(PluginError):
+    """The plugin is there, but an optional dependency it needs is not installed.
+
+    The message is the `MissingDependencyError`'s (the `__cause__`), which names the extra to
+    install, e.g. ``pip install 'clutterscope[ae]'``.
+    """
 
 
 @dataclass(frozen=True)
@@ -168,6 +182,8 @@ class PluginRegistry:
         Raises:
             UnknownPluginError: If nobody offers it; the message lists what is available.
             PluginConflictError: If several plugins offer it; the message names them all.
+            PluginUnavailableError: If its class's `check_dependencies()` finds an optional
+                dependency missing; the message names the extra to install.
         """
         group = self._by_key.get((kind, name))
         if not group:
@@ -176,6 +192,12 @@ class PluginRegistry:
         if len(group) > 1:
             claimants = " and ".join(f"{e.distribution} {e.version} ({e.plugin})" for e in group)
             raise PluginConflictError(f"{kind} {name!r} is claimed by both {claimants}")
+        check = getattr(group[0].cls, "check_dependencies", None)
+        if callable(check):
+            try:
+                check()
+            except MissingDependencyError as exc:
+                raise PluginUnavailableError(str(exc)) from exc
         return group[0]
 
     def detector(self, name: str) -> type:

@@ -6,11 +6,13 @@ import logging
 
 import pytest
 
+from clutterscope.core import MissingDependencyError
 from clutterscope.detectors import RXDetector
 from clutterscope.plugins import (
     BUILTIN_DISTRIBUTION,
     PluginConflictError,
     PluginError,
+    PluginUnavailableError,
     UnknownPluginError,
     load_registry,
 )
@@ -350,6 +352,53 @@ def test_unknown_name_raises_and_lists_what_is_available(plugin_site):
     with pytest.raises(LookupError):  # the whole family is a LookupError, as KeyError is
         registry.get("driver", "arm/nope")
     assert issubclass(UnknownPluginError, PluginError)
+
+
+NEEDS_AN_EXTRA = """
+from clutterscope.core import require_installed
+from clutterscope.plugins import hookimpl
+
+
+class Detector:
+    name = "needy"
+
+    @classmethod
+    def check_dependencies(cls):
+        require_installed(["surely_not_installed_anywhere"], extra="needy", feature="needy")
+
+    def fit(self, scene):
+        return self
+
+    def score(self, scene):
+        raise NotImplementedError
+
+
+@hookimpl
+def clutterscope_detectors():
+    return [Detector]
+"""
+
+
+def test_class_missing_an_optional_dependency_is_listed_and_refused_naming_the_extra(
+    plugin_site,
+):
+    plugin_site.install(
+        "acme-needy", entry_points={"needy": "acme_needy"}, modules={"acme_needy": NEEDS_AN_EXTRA}
+    )
+
+    registry = load_registry()
+
+    assert registry.names("detector") == ["kmeans-ae", "needy", "rx"]
+    assert registry.broken == ()
+    with pytest.raises(PluginUnavailableError) as raised:
+        registry.detector("needy")
+    assert str(raised.value) == (
+        "needy needs surely_not_installed_anywhere, which is not installed: "
+        "pip install 'clutterscope[needy]'"
+    )
+    assert isinstance(raised.value, PluginError)
+    assert isinstance(raised.value.__cause__, MissingDependencyError)
+    assert registry.detector("kmeans-ae").__name__ == "KMeansAutoencoderDetector"  # torch is here
 
 
 # -- cycle-event observers -------------------------------------------------------------------
