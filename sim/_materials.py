@@ -26,11 +26,15 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-import prosail
 import spectral
 from scipy.interpolate import PchipInterpolator
 
+from ._dependencies import sim_dependency
 from ._spectra import CAMERA_WAVELENGTHS, FloatArray
+
+# prosail and earthlib come with the extra `clutterscope[sim]`; without them this import says so.
+with sim_dependency("prosail"):
+    import prosail
 
 MaterialKind = Literal["pure", "anomaly", "background", "reference"]
 
@@ -89,7 +93,8 @@ def _gauss(mu: float, sigma: float) -> FloatArray:
 @functools.lru_cache(maxsize=1)
 def _earthlib_library() -> tuple[dict[str, int], FloatArray, FloatArray]:
     """Load earthlib's spectral library once: name -> row, wavelengths (nm), spectra."""
-    data = importlib.resources.files("earthlib") / "data"
+    with sim_dependency("earthlib"):
+        data = importlib.resources.files("earthlib") / "data"
     with importlib.resources.as_file(data) as folder:
         with open(folder / "spectra.csv", newline="") as fh:
             names: dict[str, int] = {}

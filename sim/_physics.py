@@ -18,11 +18,13 @@ import numpy.typing as npt
 # simulation builds them where the orchestrator and the drivers expect them.
 from clutterscope.core import MAT_THICKNESS, WHITE_TILE_CENTRE
 
+from ._dependencies import sim_dependency
 from ._quiet import c_output_silenced
 
 # pybullet's C core prints its build time on import and "argv[0]=" on connect, straight to the
 # process's stdout, which would corrupt `--json` output; both are silenced at the descriptor.
-with c_output_silenced():
+# Without pybullet (the extra `clutterscope[sim]`) the import says which extra to install.
+with sim_dependency("pybullet"), c_output_silenced():
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
