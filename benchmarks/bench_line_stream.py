@@ -59,12 +59,11 @@ from clutterscope.drivers import (
     SimClock,
 )
 from clutterscope.drivers.mock import MockPushbroom
-from clutterscope.orchestrator.bus._nodes import DriverNode
+from clutterscope.orchestrator.bus import Bus, DriverNode, Request
 from clutterscope.orchestrator.bus._proxies import PushbroomProxy
-from clutterscope.orchestrator.bus._session import Bus, Request
 from clutterscope.orchestrator.bus._wire import decode_line, encode_line
-from clutterscope.orchestrator.common._memory import tune_allocator
-from clutterscope.orchestrator.runs._store import EnviLineWriter, RunStore
+from clutterscope.orchestrator.common import tune_allocator
+from clutterscope.orchestrator.runs import EnviLineWriter, RunStore
 
 CELL = "bench"
 CAMERA_RATE = 16.7  # lines/s: the 60 ms exposure of MockPushbroomConfig, as the issue rounds it

@@ -43,8 +43,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from clutterscope.orchestrator.bus._client import DaemonClient
-from clutterscope.orchestrator.config._config import ZenohSettings, default_config, zenoh_config
+from clutterscope.orchestrator.bus import DaemonClient
+from clutterscope.orchestrator.config import ZenohSettings, default_config, zenoh_config
 
 
 def free_port() -> int:

@@ -200,7 +200,7 @@ def test_cli_simulation_commands_without_the_sim_extra_are_one_line_naming_it(co
 
     # Not bad input but a missing package: the CLI's exit status for environment failures.
     assert done.returncode == 1
-    assert lines(done.stderr) == [f"clutterscope: error: MissingDependencyError: {SIM_MISSING}"]
+    assert lines(done.stderr) == [f"clutterscope: error: {SIM_MISSING}"]
     assert done.stdout == ""
     assert not out.exists()
 

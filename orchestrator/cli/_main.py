@@ -17,6 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from clutterscope.core import MissingDependencyError
+
 from ..common import InputError
 from ._errors import UserError
 
@@ -50,6 +52,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:  # UserError too: bad input, whoever found it
         print(f"clutterscope: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except MissingDependencyError as exc:  # an environment failure with its own remedy
+        print(f"clutterscope: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
     except KeyboardInterrupt:
         print("clutterscope: interrupted", file=sys.stderr)
         return 130

@@ -22,13 +22,13 @@ from clutterscope.drivers import (
 from clutterscope.drivers.mock import HOME_JOINTS, MockArm, MockRail, SimulatedCell
 from clutterscope.sim import (
     CAMERA_WAVELENGTHS,
+    DEFAULT_TOF_POSITION,
     CameraIntrinsics,
     default_passes,
     look_down_pose,
     render_tof,
     warm_fraction_after,
 )
-from clutterscope.sim._camera import DEFAULT_TOF_POSITION
 
 LINE_STEP = 0.01 * 0.060  # 1 cm/s for 60 ms: 0.6 mm per line
 # A lamp that warms in about 2 min instead of the simulation's 23 min: the same model, fewer

@@ -9,8 +9,8 @@ from pathlib import Path
 
 from buses import free_port
 
-from clutterscope.orchestrator.config._config import DaemonConfig, ZenohSettings, default_config
-from clutterscope.orchestrator.daemon._daemon import Daemon
+from clutterscope.orchestrator.config import DaemonConfig, ZenohSettings, default_config
+from clutterscope.orchestrator.daemon import Daemon
 
 SHORT_CYCLE = {
     "detector": "rx",

@@ -24,7 +24,7 @@ import zenoh
 
 from clutterscope.orchestrator.bus._router import open_router, router_config, run_router
 from clutterscope.orchestrator.common import InputError
-from clutterscope.orchestrator.config._config import ZenohSettings, zenoh_config
+from clutterscope.orchestrator.config import ZenohSettings, zenoh_config
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"

@@ -22,10 +22,8 @@ from clutterscope.drivers import (
 from clutterscope.drivers.mock import (
     SimulatedCell,
 )
-from clutterscope.orchestrator.bus._nodes import DriverNode
-from clutterscope.orchestrator.bus._proxies import PROXIES
-from clutterscope.orchestrator.bus._session import Bus, Request, RpcError
-from clutterscope.orchestrator.common._errors import NoResponder, RemoteError, RequestTimeout
+from clutterscope.orchestrator.bus import PROXIES, Bus, DriverNode, Request, RpcError
+from clutterscope.orchestrator.common import NoResponder, RemoteError, RequestTimeout
 
 
 @pytest.fixture

@@ -15,6 +15,7 @@ import zenoh
 
 from clutterscope.orchestrator.cli import main
 from clutterscope.orchestrator.common import InputError
+from clutterscope.orchestrator.config import CycleSettings, SettingsError, merged_settings
 from clutterscope.orchestrator.config._config import (
     DRIVER_KINDS,
     DaemonConfig,
@@ -25,7 +26,6 @@ from clutterscope.orchestrator.config._config import (
     load_driver_node_config,
     zenoh_config,
 )
-from clutterscope.orchestrator.config._settings import CycleSettings, SettingsError, merged_settings
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"

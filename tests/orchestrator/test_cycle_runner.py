@@ -26,9 +26,9 @@ from clutterscope.drivers.mock import (
     MockRail,
     MockTof,
 )
-from clutterscope.orchestrator.common._errors import TransitionError
+from clutterscope.orchestrator.common import TransitionError
 from clutterscope.orchestrator.common._state import STAGE_STATES, CycleState
-from clutterscope.orchestrator.cycle._runner import CycleRunner, CycleSpec, Interlock
+from clutterscope.orchestrator.cycle import CycleRunner, CycleSpec, Interlock
 from clutterscope.orchestrator.cycle._stages import STAGES, CellDrivers, CycleContext, CycleSettings
 from clutterscope.plugins import load_registry
 

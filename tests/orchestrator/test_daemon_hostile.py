@@ -12,7 +12,7 @@ from daemons import DaemonThread, daemon_config
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from clutterscope.orchestrator.config._settings import SettingsError, merged_settings
+from clutterscope.orchestrator.config import SettingsError, merged_settings
 
 pytestmark = pytest.mark.slow
 

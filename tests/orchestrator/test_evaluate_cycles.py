@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from clutterscope.orchestrator.cycle import _stages
 from clutterscope.orchestrator.cycle._stages import StageError
-from clutterscope.orchestrator.daemon._evaluate import evaluate_scenarios
+from clutterscope.orchestrator.daemon import evaluate_scenarios
 
 
 async def test_a_failed_cycle_is_reported_and_the_evaluation_goes_on(tmp_path, monkeypatch):

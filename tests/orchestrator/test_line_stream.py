@@ -13,10 +13,9 @@ from buses import free_port, loopback
 
 from clutterscope.drivers import LINE_BANDS, LINE_PIXELS, SimClock
 from clutterscope.drivers.mock import MockPushbroom
-from clutterscope.orchestrator.bus._nodes import DriverNode
+from clutterscope.orchestrator.bus import Bus, DriverNode
 from clutterscope.orchestrator.bus._proxies import PushbroomProxy
-from clutterscope.orchestrator.bus._session import Bus
-from clutterscope.orchestrator.runs._store import EnviLineWriter, RunStore
+from clutterscope.orchestrator.runs import EnviLineWriter, RunStore
 
 LINES = 200
 SEED = 7

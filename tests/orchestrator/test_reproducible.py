@@ -18,9 +18,9 @@ import pytest
 from buses import free_port
 from daemons import SHORT_CYCLE, daemon_config
 
-from clutterscope.orchestrator.bus._client import DaemonClient
-from clutterscope.orchestrator.config._config import ZenohSettings, zenoh_config
-from clutterscope.orchestrator.daemon._daemon import serving_daemon
+from clutterscope.orchestrator.bus import DaemonClient
+from clutterscope.orchestrator.config import ZenohSettings, zenoh_config
+from clutterscope.orchestrator.daemon import serving_daemon
 
 pytestmark = pytest.mark.slow
 

@@ -23,8 +23,8 @@ import zenoh
 from buses import free_port
 from daemons import SHORT_CYCLE
 
-from clutterscope.orchestrator.bus._client import DaemonClient
-from clutterscope.orchestrator.config._config import load_config, zenoh_config
+from clutterscope.orchestrator.bus import DaemonClient
+from clutterscope.orchestrator.config import load_config, zenoh_config
 
 pytestmark = pytest.mark.slow
 

@@ -6,7 +6,7 @@ import itertools
 
 import pytest
 
-from clutterscope.orchestrator.common._errors import TransitionError
+from clutterscope.orchestrator.common import TransitionError
 from clutterscope.orchestrator.common._state import (
     STAGE_STATES,
     TRANSITIONS,
@@ -96,7 +96,7 @@ def test_a_failing_listener_does_not_block_a_transition():
 
 
 def test_one_stage_table_gives_every_list_of_stages():
-    from clutterscope.orchestrator.common._state import STAGE_NAMES, STAGE_TABLE
+    from clutterscope.orchestrator.common import STAGE_NAMES, STAGE_TABLE
     from clutterscope.orchestrator.cycle import _stages
     from clutterscope.orchestrator.runs import _report
 
@@ -115,7 +115,7 @@ def test_one_stage_table_gives_every_list_of_stages():
 def test_run_statuses_and_cycle_ends_are_strings():
     import json
 
-    from clutterscope.orchestrator.common._status import (
+    from clutterscope.orchestrator.common import (
         CYCLE_END_EVENTS,
         FINAL_STATUSES,
         CycleEnd,

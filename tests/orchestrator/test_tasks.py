@@ -7,7 +7,7 @@ import logging
 
 import pytest
 
-from clutterscope.orchestrator.bus._tasks import TaskSet
+from clutterscope.orchestrator.bus import TaskSet
 
 
 async def test_a_failed_task_is_logged_with_its_name_and_traceback(caplog):
