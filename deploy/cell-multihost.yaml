@@ -55,10 +55,34 @@ cycle:
   rescan: full
   reference_lines: 100
 
+# The envelope every motion keeps to: every arm and rail command of a cycle (scan poses,
+# references, home, pushes) and every planned push is checked against it before it is sent,
+# and a start whose settings could not keep to it is refused, naming the rule.
 safety:
-  clearance: 0.02
-  push_height: 0.01
-  link_clearance: 0.05
+  clearance: 0.01                 # tip above the table outside the push segment, m
+  push_height: 0.01               # tip above the table during the push, m
+  link_clearance: 0.0             # every joint frame above the table, m
+  max_joint_speed: 1.05           # leading-joint speed of a joint move, rad/s (moveJ default)
+  max_tool_speed: 0.25            # tool speed of a straight move, m/s (moveL default)
+  max_rail_speed: 0.1             # rail speed, m/s
+
+# The cell model: where the arm's base, the rail, the cameras, the tip and the mat are, in the
+# world frame (x across the track, y along it, z up from the table). The defaults are the
+# simulated cell's; a real cell states its measured values. Stages, planner, registration and
+# the simulated cell all use this one model.
+geometry:
+  base_x: 0.0                     # world x of the arm's base, m
+  base_height: 0.40               # world z of the arm's base, m
+  base_yaw: 3.141592653589793     # base frame about world z, rad
+  rail_centre: 0.5                # rail position with the base at world y = 0, m
+  rail_direction: -1.0            # world y direction of a growing rail position, +1 or -1
+  camera_offset: [0.0, -0.06, 0.02]   # camera centre in the flange frame, m
+  tip_length: 0.15                # gripper tip along the flange's z, m
+  mat_top: 0.004                  # the mat's top above the table: the floor of every clearance
+  workspace_xy_min: [-0.2, -0.8]  # the box the tip stays in, world m (its floor: the mat)
+  workspace_max: [0.8, 0.8, 1.2]
+  keep_out: []                    # boxes no tip or joint frame may enter, e.g.
+  # - {name: camera mast, min: [0.7, -0.1, 0.0], max: [0.8, 0.1, 1.2]}
 
 run_store:
   path: /var/lib/clutterscope/runs

@@ -8,12 +8,13 @@ planned, out. `check_plan` independently checks a plan against a `SafetyEnvelope
 from ._kinematics import ArmKinematics, CellModel, IkSolution, dh_frames
 from ._protocol import Planner
 from ._radial import PlanStatus, PushPlan, RadialPushPlanner, height_map, swept_volumes
-from ._safety import SafetyEnvelope, SafetyVerdict, check_plan
+from ._safety import Box, SafetyEnvelope, SafetyVerdict, check_path, check_plan, joint_path
 from ._trajectory import LINE_STEP, Segment, Trajectory
 
 __all__ = [
     "LINE_STEP",
     "ArmKinematics",
+    "Box",
     "CellModel",
     "IkSolution",
     "PlanStatus",
@@ -24,8 +25,10 @@ __all__ = [
     "SafetyVerdict",
     "Segment",
     "Trajectory",
+    "check_path",
     "check_plan",
     "dh_frames",
     "height_map",
+    "joint_path",
     "swept_volumes",
 ]

@@ -132,6 +132,9 @@ def _build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--planner", default="radial-push", help="planner name")
     plan.add_argument("--out", type=Path, help="folder for plans.json and plans.png "
                       "(default: SCENE_DIR/plans)")  # fmt: skip
+    plan.add_argument("--config", type=Path, help="daemon configuration whose geometry: and "
+                      "safety: the plans are checked against (default: the simulated "
+                      "cell's)")  # fmt: skip
     plan.add_argument("--json", action="store_true", help="print one JSON object")
     plan.set_defaults(handler=_cmd_plan)
 
@@ -335,21 +338,28 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from clutterscope.planners import SafetyEnvelope
     from clutterscope.plugins import load_registry
 
-    from ..services import build_planner, load_detection, plan, save_planning, simulated_cell_model
+    from ..config import default_config, load_config
+    from ..services import (
+        build_planner,
+        home_cell_model,
+        load_detection,
+        plan,
+        safety_envelope,
+        save_planning,
+    )
 
     if args.targets < 1:
         raise UserError(f"--targets must be at least 1, got {args.targets}")
     out = args.out or args.path / "plans"
     planner = build_planner(load_registry(), args.planner, {})
+    config = load_config(args.config) if args.config else default_config()
     with _status(f"planning pushes for {args.path}", enabled=not args.json):
         loaded, detection = load_detection(args.path, targets=args.targets)
-        cell = simulated_cell_model()
-        result = plan(
-            loaded.scene, detection, planner, cell, SafetyEnvelope(cell), name=args.planner
-        )
+        cell = home_cell_model(config.geometry.cell_geometry())
+        envelope = safety_envelope(cell, config.safety, config.geometry.keep_out_boxes())
+        result = plan(loaded.scene, detection, planner, cell, envelope, name=args.planner)
         save_planning(result, loaded.scene, out, scene_path=loaded.path)
     document = result.to_dict(scene=loaded.path, out=out)
     if args.json:

@@ -26,6 +26,7 @@ working directory.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from collections.abc import Hashable, Iterable, Mapping
@@ -44,6 +45,8 @@ from pydantic import (
     model_validator,
 )
 
+from clutterscope.core import CellGeometry
+
 from ..common import InputError
 from ._settings import PLUGIN_NAME, CycleSettings, problems
 from ._settings import StrictModel as _Model
@@ -57,6 +60,8 @@ __all__ = [
     "DriverKind",
     "DriverNodeConfig",
     "DriversConfig",
+    "GeometryConfig",
+    "KeepOutBox",
     "RunStoreConfig",
     "SafetyConfig",
     "SimulationConfig",
@@ -251,7 +256,12 @@ class SimulationConfig(_Model):
 
 
 class SafetyConfig(_Model):
-    """The safety envelope every plan is checked against (`planners.SafetyEnvelope`)."""
+    """The safety envelope every motion is checked against (`planners.SafetyEnvelope`).
+
+    Every arm and rail command of a cycle (scan poses, references, home, pushes) and every
+    planned push is checked against it before it is sent; settings that cannot keep to it are
+    refused at `start`.
+    """
 
     clearance: float = Field(default=0.01, ge=0.0)
     """Least tip height above the table outside the push segment, m."""
@@ -259,6 +269,82 @@ class SafetyConfig(_Model):
     """Least tip height above the table in the push segment, m."""
     link_clearance: float = Field(default=0.0, ge=0.0)
     """Least height of every joint frame above the table, m."""
+    max_joint_speed: float = Field(default=1.05, gt=0.0, le=math.pi)
+    """Fastest leading-joint speed of a joint move, rad/s (ur_rtde's moveJ default; the
+    UR3e's base, shoulder and elbow top out at pi rad/s)."""
+    max_tool_speed: float = Field(default=0.25, gt=0.0, le=1.0)
+    """Fastest tool speed of a straight move, m/s (ur_rtde's moveL default)."""
+    max_rail_speed: float = Field(default=0.1, gt=0.0)
+    """Fastest rail move, m/s."""
+
+
+_CELL_DEFAULTS = CellGeometry()
+
+
+class KeepOutBox(_Model):
+    """A world box no joint frame and no tip may enter: the rail, a camera mount, a fixture."""
+
+    name: str = ""
+    """What it is, for the refusal message."""
+    min: tuple[float, float, float]
+    """Lower corner, world m."""
+    max: tuple[float, float, float]
+    """Upper corner, world m."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> KeepOutBox:
+        if not all(lo < hi for lo, hi in zip(self.min, self.max, strict=True)):
+            raise ValueError(f"min {list(self.min)} must be below max {list(self.max)}")
+        return self
+
+
+class GeometryConfig(_Model):
+    """The cell model: where the arm's base, the rail, the cameras, the tip and the mat are.
+
+    The defaults are the simulated cell's (`clutterscope.core.CellGeometry`); a real cell
+    states its own measured values. The daemon, the stages, the planner, registration and
+    the simulated cell all use this one model.
+    """
+
+    base_x: float = _CELL_DEFAULTS.base_x
+    """World x of the arm's base, m."""
+    base_height: float = Field(default=_CELL_DEFAULTS.base_height, gt=0.0)
+    """World z of the arm's base above the table plane, m."""
+    base_yaw: float = _CELL_DEFAULTS.base_yaw
+    """Rotation of the base frame about world z, rad."""
+    rail_centre: float = _CELL_DEFAULTS.rail_centre
+    """Rail position at which the base is at world y = 0, m."""
+    rail_direction: float = _CELL_DEFAULTS.rail_direction
+    """The world y direction a growing rail position moves in: +1 or -1."""
+    camera_offset: tuple[float, float, float] = _CELL_DEFAULTS.camera_offset
+    """Camera centre in the tool (flange) frame, m (the ToF and the pushbroom are co-aligned)."""
+    tip_length: float = Field(default=_CELL_DEFAULTS.tip_length, gt=0.0)
+    """Closed-gripper tip distance along the flange's z, m."""
+    mat_top: float = Field(default=_CELL_DEFAULTS.mat_top, ge=0.0)
+    """Height of the mat's top above the table plane, m: the floor of every clearance."""
+    workspace_xy_min: tuple[float, float] = _CELL_DEFAULTS.workspace_xy_min
+    """(x, y) lower corner of the box the tip must stay in, world m."""
+    workspace_max: tuple[float, float, float] = _CELL_DEFAULTS.workspace_max
+    """Upper corner of that box, world m."""
+    keep_out: list[KeepOutBox] = Field(default_factory=list)
+    """Boxes no joint frame and no tip may enter."""
+
+    @model_validator(mode="after")
+    def _unit_rail(self) -> GeometryConfig:
+        if self.rail_direction not in (-1.0, 1.0):
+            raise ValueError(f"rail_direction must be +1 or -1, got {self.rail_direction}")
+        return self
+
+    def cell_geometry(self) -> CellGeometry:
+        """The core cell model these values describe."""
+        fields = self.model_dump(exclude={"keep_out"})
+        return CellGeometry(**fields)
+
+    def keep_out_boxes(
+        self,
+    ) -> tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...]:
+        """The keep-out boxes as (lower, upper) corners."""
+        return tuple((box.min, box.max) for box in self.keep_out)
 
 
 class RunStoreConfig(_Model):
@@ -305,8 +391,10 @@ class DaemonConfig(_Model):
     """The simulated cell of the mock backends."""
     cycle: CycleSettings = Field(default_factory=CycleSettings)
     """What each cycle runs with; a start's settings are merged over it (`merged_settings`)."""
+    geometry: GeometryConfig = Field(default_factory=GeometryConfig)
+    """The cell model (the simulated cell's by default)."""
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
-    """Safety envelope distances, m."""
+    """The envelope every motion keeps to."""
     run_store: RunStoreConfig = Field(default_factory=RunStoreConfig)
     """Where runs are written."""
     lamp_policy: Literal["keep_on", "off_on_fault", "off_after_cycle"] = "keep_on"

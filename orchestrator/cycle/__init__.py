@@ -1,31 +1,32 @@
 """One cycle: the stage coroutines and the runner.
 
 The stages are written against the driver Protocols; the runner moves the state machine
-through them.
+through them. Every motion they send passes the safety envelope first (`UnsafeMotion` when
+it does not), and `preflight` refuses settings that could not, before a cycle starts.
 """
 
-from ._runner import (
-    CycleRunner,
-    CycleSpec,
-    Interlock,
-)
-from ._stages import (
-    CellDrivers,
-    CycleContext,
-)
-from ._truth import (
-    SimulatedTruth,
-    ToFTruth,
-    TruthSource,
-)
+from ._context import StageError, StageProducts, UnsafeMotion, pass_plans
+from ._preflight import preflight
+from ._runner import CycleRunner, CycleSpec, Interlock
+from ._stages import STAGE_FUNCTIONS, STAGES, CellDrivers, CycleContext, run_stage
+from ._truth import PassTruthSource, SimulatedTruth, ToFTruth, TruthSource
 
 __all__ = [
+    "STAGES",
+    "STAGE_FUNCTIONS",
     "CellDrivers",
     "CycleContext",
     "CycleRunner",
     "CycleSpec",
     "Interlock",
+    "PassTruthSource",
     "SimulatedTruth",
+    "StageError",
+    "StageProducts",
     "ToFTruth",
     "TruthSource",
+    "UnsafeMotion",
+    "pass_plans",
+    "preflight",
+    "run_stage",
 ]

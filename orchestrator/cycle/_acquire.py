@@ -38,6 +38,7 @@ from ._context import (
     CycleContext,
     FloatArray,
     StageError,
+    check_rail_move,
     go_home,
     move_arm,
     move_rail,
@@ -45,15 +46,14 @@ from ._context import (
     pass_plans,
     solve_ik,
     unwrap_group,
+    white_sweep,
 )
+from ._preflight import WHITE_SPARE_LINES
 from ._truth import PassTruthSource
 
 # The white reference must be clearly brighter than the dark one; less means the lamp is off
 # or the tile is not under the camera (12-bit counts).
 _WHITE_MIN_SIGNAL = 100.0
-# Extra exposures of travel on the white sweep, so it yields `reference_lines` lines before
-# the rail stops.
-_WHITE_SPARE_LINES = 4
 
 
 @dataclass
@@ -121,6 +121,7 @@ async def _sweep(
                     break
 
     travel = abs(rail_end - rail.position)
+    check_rail_move(ctx, rail_end, speed, f"{what}: the sweep")
     ctx.commanded(pushbroom)
     ctx.commanded(rail)
     try:
@@ -249,20 +250,16 @@ async def _white_reference(
     ctx: CycleContext, header: Path, wavelengths: FloatArray
 ) -> dict[str, Any]:
     """Sweep slowly over the white tile, keeping `reference_lines` lines."""
-    s, geometry = ctx.settings, ctx.geometry
-    period = ctx.line_intrinsics.line_period
+    s = ctx.settings
+    n = s.reference_lines
+    pose, rail_end, speed = white_sweep(
+        s, ctx.geometry, ctx.line_intrinsics.line_period, WHITE_SPARE_LINES
+    )
     x, y = s.white_tile
     half = s.white_sweep / 2.0
-    n = s.reference_lines
-    speed = s.white_sweep / ((n + _WHITE_SPARE_LINES) * period)
-    # The camera held over the tile as for a pass: the flange pose from the pass geometry.
-    pose = geometry.scan_pose(
-        PassPlan(x=x, y_start=y + half, n_lines=2, height=s.scan_height, speed=speed)
-    )
-    rail_end = geometry.rail_position_for_base_y(y - half)
     q = solve_ik(ctx, pose.base_T_tool, ctx.drivers.arm.joints, "the white reference pose")
-    await move_arm(ctx, q)
-    await move_rail(ctx, pose.rail_start)
+    await move_arm(ctx, q, what="the move to the white reference pose")
+    await move_rail(ctx, pose.rail_start, what="the rail move to the white reference")
     async with _line_writer(
         header, wavelengths, description="white reference over the Spectralon tile"
     ) as writer:
@@ -425,8 +422,8 @@ async def _one_pass(
     d, geometry = ctx.drivers, ctx.geometry
     pose = geometry.scan_pose(plan)
     q = solve_ik(ctx, pose.base_T_tool, d.arm.joints, f"pass {k}'s scan pose")
-    await move_arm(ctx, q)
-    await move_rail(ctx, pose.rail_start)
+    await move_arm(ctx, q, what=f"the move to pass {k}'s scan pose")
+    await move_rail(ctx, pose.rail_start, what=f"the rail move to pass {k}'s start")
     async with _line_writer(
         folder / SCAN_FILES.pass_header(k),
         d.pushbroom.wavelengths,

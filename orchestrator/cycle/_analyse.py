@@ -17,7 +17,7 @@ import numpy.typing as npt
 from clutterscope.core import Scene
 from clutterscope.detectors import Detector, SceneError, load_scene
 from clutterscope.perception import RegisteredScene
-from clutterscope.planners import Planner, SafetyEnvelope
+from clutterscope.planners import CellModel, Planner, SafetyEnvelope
 
 from ..common import InputError
 from ..runs import jsonable
@@ -26,7 +26,6 @@ from ..services import (
     Planning,
     build_detector,
     build_planner,
-    cell_model_for,
     load_detection,
     save_detection,
     save_planning,
@@ -35,7 +34,7 @@ from ..services import (
 from ..services import detect as detect_scene
 from ..services import plan as plan_pushes
 from ..services import register as register_scan_folder
-from ._context import CycleContext, operation
+from ._context import CycleContext, envelope, operation
 
 __all__ = ["detect", "plan", "register"]
 
@@ -150,20 +149,22 @@ async def plan(ctx: CycleContext) -> dict[str, Any]:
     Raises:
         InputError: Unknown planner or parameters, or no detection to plan on.
     """
-    s, d = ctx.settings, ctx.drivers
-    model = cell_model_for(
-        ctx.geometry,
-        joints=d.arm.joints,
-        rail=d.rail.position,
-        rail_limits=d.rail.limits,
-        kinematics=ctx.kinematics,
-    )
+    s = ctx.settings
+    env = envelope(ctx)  # the cell as it is now, with the configured limits
     planner = build_planner(ctx.registry, s.planner, s.planner_params)
     scene, detection = await _detection(ctx)
     plan_dir = ctx.run.path / "plan"
     with operation(ctx, "plan.planner", planner=s.planner) as info:
         planning = await asyncio.to_thread(
-            _plan, scene, detection, planner, model, s.planner, plan_dir, ctx.run.path / "scene"
+            _plan,
+            scene,
+            detection,
+            planner,
+            env.cell,
+            env,
+            s.planner,
+            plan_dir,
+            ctx.run.path / "scene",
         )
         info.update(plans=len(planning.plans), safe=planning.safe)
     ctx.products.planning = planning
@@ -191,12 +192,13 @@ def _plan(
     scene: Scene,
     detection: Detection,
     planner: Planner,
-    model: Any,
+    model: CellModel,
+    env: SafetyEnvelope,
     name: str,
     plan_dir: Path,
     scene_dir: Path,
 ) -> Planning:
-    planning = plan_pushes(scene, detection, planner, model, SafetyEnvelope(model), name=name)
+    planning = plan_pushes(scene, detection, planner, model, env, name=name)
     save_planning(planning, scene, plan_dir, scene_path=scene_dir)
     return planning
 

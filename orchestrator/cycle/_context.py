@@ -19,6 +19,7 @@ from clutterscope.core import (
     CellGeometry,
     LineCamera,
     PassPlan,
+    ScanPose,
 )
 from clutterscope.drivers import (
     Arm,
@@ -30,9 +31,10 @@ from clutterscope.drivers import (
     Ur3eKinematics,
 )
 from clutterscope.perception import RegisteredScene
+from clutterscope.planners import Box, SafetyEnvelope, check_path, joint_path
 from clutterscope.plugins import PluginRegistry
 
-from ..config import CycleSettings
+from ..config import CycleSettings, SafetyConfig
 from ..runs import (
     RunStore,
     jsonable,
@@ -40,6 +42,8 @@ from ..runs import (
 from ..services import (
     Detection,
     Planning,
+    cell_model_for,
+    safety_envelope,
 )
 from ._truth import TruthSource
 
@@ -119,6 +123,8 @@ class CycleContext:
         kinematics: The arm's kinematics (IK of scan and home poses).
         line_intrinsics: The pushbroom's calibration, for cameras.json and the line period.
         products: What the analysis stages have produced so far.
+        safety: The envelope's limits (the config's ``safety:``); every motion is checked.
+        keep_out: World boxes no tip or joint frame may enter (the config's geometry).
     """
 
     drivers: CellDrivers
@@ -134,6 +140,8 @@ class CycleContext:
     kinematics: Ur3eKinematics = field(default_factory=Ur3eKinematics)
     line_intrinsics: LineCamera = DEFAULT_LINE_CAMERA
     products: StageProducts = field(default_factory=StageProducts)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    keep_out: tuple[Box, ...] = ()
 
 
 def pass_plans(
@@ -218,27 +226,128 @@ def home_pose(ctx: CycleContext) -> tuple[float, FloatArray]:
     return rail, solve_ik(ctx, pose, HOME_JOINTS, "the ToF home pose")
 
 
-async def move_arm(ctx: CycleContext, q: npt.ArrayLike) -> None:
-    arm = ctx.drivers.arm
-    ctx.commanded(arm)
-    await arm.move_joints(q, ctx.settings.joint_speed, timeout=ctx.settings.move_timeout)
+def white_sweep(
+    settings: CycleSettings, geometry: CellGeometry, line_period: float, spare_lines: int
+) -> tuple[ScanPose, float, float]:
+    """The white reference's sweep: its scan pose, the rail's end and the rail speed.
 
-
-async def move_rail(ctx: CycleContext, position: float, speed: float | None = None) -> None:
-    rail = ctx.drivers.rail
-    ctx.commanded(rail)
-    await rail.move_to(
-        float(position),
-        ctx.settings.move_speed if speed is None else speed,
-        timeout=ctx.settings.move_timeout,
+    The camera is held over the tile as for a pass, `settings.white_sweep` long, slow enough
+    for `reference_lines` lines and `spare_lines` more.
+    """
+    x, y = settings.white_tile
+    half = settings.white_sweep / 2.0
+    speed = settings.white_sweep / ((settings.reference_lines + spare_lines) * line_period)
+    pose = geometry.scan_pose(
+        PassPlan(x=x, y_start=y + half, n_lines=2, height=settings.scan_height, speed=speed)
     )
+    return pose, geometry.rail_position_for_base_y(y - half), speed
+
+
+class UnsafeMotion(StageError):  # noqa: N818 -- named for what it is, as the rules are
+    """The safety envelope refused a motion; nothing was sent to the device."""
+
+
+def envelope_of(
+    geometry: CellGeometry,
+    safety: SafetyConfig,
+    keep_out: tuple[Box, ...],
+    *,
+    joints: npt.ArrayLike,
+    rail: float,
+    rail_limits: tuple[float, float],
+    kinematics: Ur3eKinematics,
+) -> SafetyEnvelope:
+    """The one envelope every motion is checked against, for the cell in a given state."""
+    model = cell_model_for(
+        geometry, joints=joints, rail=rail, rail_limits=rail_limits, kinematics=kinematics
+    )
+    return safety_envelope(model, safety, keep_out)
+
+
+def envelope(ctx: CycleContext) -> SafetyEnvelope:
+    """The envelope for the cell as it is now."""
+    d = ctx.drivers
+    return envelope_of(
+        ctx.geometry,
+        ctx.safety,
+        ctx.keep_out,
+        joints=d.arm.joints,
+        rail=d.rail.position,
+        rail_limits=d.rail.limits,
+        kinematics=ctx.kinematics,
+    )
+
+
+def joint_move_reasons(
+    env: SafetyEnvelope, start: npt.ArrayLike, end: npt.ArrayLike, speed: float
+) -> list[str]:
+    """Why a joint move (rail fixed, all joints interpolated) from `start` to `end` is unsafe."""
+    reasons = []
+    if not speed <= env.max_joint_speed:
+        reasons.append(f"joint speed {speed} rad/s over the {env.max_joint_speed} rad/s allowed")
+    return reasons + list(check_path(env, joint_path(start, end)).reasons)
+
+
+def rail_move_reasons(
+    env: SafetyEnvelope, start: npt.ArrayLike, position: float, speed: float
+) -> list[str]:
+    """Why a rail move from `start` (rail and six joints) to rail `position` is unsafe."""
+    reasons = []
+    if not speed <= env.max_rail_speed:
+        reasons.append(f"rail speed {speed} m/s over the {env.max_rail_speed} m/s allowed")
+    end = np.asarray(start, dtype=float).copy()
+    end[0] = position
+    return reasons + list(check_path(env, joint_path(start, end, step=0.005)).reasons)
+
+
+def refuse(ctx: CycleContext | None, what: str, reasons: list[str]) -> None:
+    """Raise `UnsafeMotion` (and record the refusal) when there is any reason."""
+    if not reasons:
+        return
+    message = f"{what}: refused by the safety envelope: " + "; ".join(reasons)
+    if ctx is not None:
+        ctx.run.add_event("safety.refused", message, motion=what, reasons=reasons)
+    raise UnsafeMotion(message)
+
+
+def _state(ctx: CycleContext) -> FloatArray:
+    """The cell's state now: rail position and six joints."""
+    state: FloatArray = np.r_[ctx.drivers.rail.position, np.asarray(ctx.drivers.arm.joints)]
+    return state.astype(np.float64)
+
+
+def check_rail_move(ctx: CycleContext, position: float, speed: float, what: str) -> None:
+    """Refuse a rail move the envelope does not allow, before it is sent."""
+    refuse(ctx, what, rail_move_reasons(envelope(ctx), _state(ctx), position, speed))
+
+
+async def move_arm(ctx: CycleContext, q: npt.ArrayLike, *, what: str = "joint move") -> None:
+    """A joint move at the cycle's joint speed, checked along its whole path first."""
+    arm = ctx.drivers.arm
+    speed = ctx.settings.joint_speed
+    start = _state(ctx)
+    end = np.r_[start[0], np.asarray(q, dtype=float)]
+    refuse(ctx, what, joint_move_reasons(envelope(ctx), start, end, speed))
+    ctx.commanded(arm)
+    await arm.move_joints(q, speed, timeout=ctx.settings.move_timeout)
+
+
+async def move_rail(
+    ctx: CycleContext, position: float, speed: float | None = None, *, what: str = "rail move"
+) -> None:
+    """A rail move, checked along its whole travel with the arm as it stands first."""
+    rail = ctx.drivers.rail
+    speed = ctx.settings.move_speed if speed is None else speed
+    check_rail_move(ctx, float(position), speed, what)
+    ctx.commanded(rail)
+    await rail.move_to(float(position), speed, timeout=ctx.settings.move_timeout)
 
 
 async def go_home(ctx: CycleContext) -> None:
     """Arm first (it folds up over the table), then the rail, to the ToF home pose."""
     rail, q = home_pose(ctx)
-    await move_arm(ctx, q)
-    await move_rail(ctx, rail)
+    await move_arm(ctx, q, what="the move home")
+    await move_rail(ctx, rail, what="the rail move home")
 
 
 def unwrap_group(group: BaseExceptionGroup[BaseException]) -> BaseException:

@@ -2,20 +2,31 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from typing import Any
 
 import numpy as np
 
-from clutterscope.planners import Trajectory
+from clutterscope.planners import Trajectory, check_path
 
 from ..runs import (
     jsonable,
     write_json_atomic,
 )
 from ..services import load_planning
-from ._context import CycleContext, FloatArray, StageError, cause, move_arm, move_rail, operation
+from ._context import (
+    CycleContext,
+    FloatArray,
+    StageError,
+    cause,
+    envelope,
+    move_arm,
+    move_rail,
+    operation,
+    refuse,
+)
 
 # Largest difference (rad, m) between the arm and rail now and where a push was planned from.
 _PLAN_START_TOLERANCE = 1e-3
@@ -118,7 +129,7 @@ async def _execute_push(
     push_rail = float(joints[segments == "push"][0, 0]) if np.any(segments == "push") else None
     if push_rail is None:
         raise StageError(f"{what}: the trajectory has no push segment")
-    await move_rail(ctx, push_rail)
+    await move_rail(ctx, push_rail, what=f"{what}: the rail move to the push")
     executed.append({"segment": "rail", "to_m": push_rail})
     previous = 0
     for name in dict.fromkeys(trajectory.segments):
@@ -133,16 +144,25 @@ async def _execute_push(
             origin = ctx.kinematics.forward(path[0, 1:])
             length = float(np.linalg.norm(target[:3, 3] - origin[:3, 3]))
             if length > _MIN_LINE:
+                env = envelope(ctx)
+                if name == "push":  # the push itself may go down to the push height
+                    env = dataclasses.replace(env, clearance=env.push_height)
+                reasons = list(check_path(env, path).reasons)
+                if not speed <= env.max_tool_speed:
+                    reasons.append(
+                        f"tool speed {speed:.3f} m/s over the {env.max_tool_speed} m/s allowed"
+                    )
+                refuse(ctx, f"{what}: the {name} line", reasons)
                 ctx.commanded(d.arm)
                 await d.arm.move_line(target, speed, timeout=s.move_timeout)
             executed.append({"segment": name, "length_m": length, "speed": speed})
         else:
             waypoints = _waypoints(path[:, 1:], s.waypoint_step)
             for q in waypoints:
-                await move_arm(ctx, q)
+                await move_arm(ctx, q, what=f"{what}: the {name} move")
             executed.append({"segment": name, "waypoints": len(waypoints)})
     final_rail = float(joints[-1, 0])
-    await move_rail(ctx, final_rail)
+    await move_rail(ctx, final_rail, what=f"{what}: the rail move back")
     executed.append({"segment": "rail", "to_m": final_rail})
 
 

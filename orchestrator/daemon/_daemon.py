@@ -49,7 +49,15 @@ from ..bus import (
 )
 from ..common import CYCLE_END_EVENTS, BusError, RunStatus, TransitionError, release_free_memory
 from ..config import DRIVER_KINDS, DaemonConfig, SettingsError, merged_settings, zenoh_config
-from ..cycle import CellDrivers, CycleContext, CycleRunner, CycleSpec, Interlock, SimulatedTruth
+from ..cycle import (
+    CellDrivers,
+    CycleContext,
+    CycleRunner,
+    CycleSpec,
+    Interlock,
+    SimulatedTruth,
+    preflight,
+)
 from ..runs import RunStore, RunStoreError, list_runs
 from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
 
@@ -135,6 +143,8 @@ class Daemon:
     def __init__(self, config: DaemonConfig, *, registry: PluginRegistry | None = None) -> None:
         self.config = config
         self.registry = registry if registry is not None else load_registry()
+        self.geometry = config.geometry.cell_geometry()
+        """The cell model every stage, plan and the simulated cell use (the config's)."""
         self.bus: Bus | None = None
         self.runner: CycleRunner | None = None
         self.cell: Any = None  # the embedded SimulatedCell, if any
@@ -227,7 +237,9 @@ class Daemon:
         mocks = [k for k in embedded if drivers.entry(k).backend == "mock"]
         if mocks:
             # Building and settling the pile takes seconds: off the loop.
-            cell = await asyncio.to_thread(simulated_cell, self.config.simulation)
+            cell = await asyncio.to_thread(
+                simulated_cell, self.config.simulation, geometry=self.geometry
+            )
             await stack.enter_async_context(cell)
             self.cell = cell
             if cell.clock.time_scale == 0:
@@ -287,8 +299,6 @@ class Daemon:
             self._proxies[kind] = proxy
 
     async def _make_context(self, run: RunStore, spec: CycleSpec) -> CycleContext:
-        from clutterscope.core import CellGeometry
-
         assert self.bus is not None and self.runner is not None
         truth = None
         if await self.bus.alive(self.bus.key(SIM_COMPONENT, "alive", "**")):
@@ -304,12 +314,14 @@ class Daemon:
         )
         return CycleContext(
             drivers=self.runner.drivers,
-            geometry=CellGeometry(),
+            geometry=self.geometry,
             registry=self.registry,
             settings=spec.settings,
             run=run,
             truth=truth,
             seed=spec.seed,
+            safety=self.config.safety,
+            keep_out=self.config.geometry.keep_out_boxes(),
         )
 
     # -- verbs ---------------------------------------------------------------------------
@@ -373,6 +385,16 @@ class Daemon:
         except SettingsError as exc:
             message = "\n".join(f"settings: {line}" for line in exc.problems)
             raise RpcError("bad_request", message) from None
+        unsafe = preflight(
+            settings,
+            geometry=self.geometry,
+            safety=self.config.safety,
+            keep_out=self.config.geometry.keep_out_boxes(),
+            rail_limits=self.runner.drivers.rail.limits,
+        )
+        if unsafe:
+            # Refused before the lamp is lit or anything moves; the daemon keeps serving.
+            raise RpcError("unsafe", "refused by the safety envelope: " + "; ".join(unsafe))
         for name, lookup in (
             (settings.detector, self.registry.detector),
             (settings.planner, self.registry.planner),

@@ -154,7 +154,7 @@ async def serve_driver(
             follower = BusFollower(bus) if kind in ("pushbroom", "tof") else None
             if follower is not None:
                 stack.push_async_callback(follower.aclose)
-            cell = simulated_cell(sim, follow=follower)
+            cell = simulated_cell(sim, geometry=config.geometry.cell_geometry(), follow=follower)
             await stack.enter_async_context(cell)
             device: Lifecycle = getattr(cell, kind)
             await stack.enter_async_context(

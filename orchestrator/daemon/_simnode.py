@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field
 
-from clutterscope.core import CameraIntrinsics
+from clutterscope.core import CameraIntrinsics, CellGeometry
 
 from ..bus import PROTOCOL_VERSION, SIM_COMPONENT, Bus, Params, Request, RpcError, parse_params
 from ..cycle import ToFTruth, TruthSource
@@ -32,17 +32,29 @@ if TYPE_CHECKING:
 __all__ = ["SIM_COMPONENT", "BusTruth", "serve_truth", "simulated_cell"]
 
 
-def simulated_cell(sim: SimulationConfig, *, follow: CellFollower | None = None) -> SimulatedCell:
-    """The `SimulatedCell` a configuration's ``simulation`` section describes."""
+def simulated_cell(
+    sim: SimulationConfig,
+    *,
+    geometry: CellGeometry | None = None,
+    follow: CellFollower | None = None,
+) -> SimulatedCell:
+    """The `SimulatedCell` a configuration's ``simulation`` section describes.
+
+    With `geometry` (the configuration's cell model), the simulator places the arm, rail and
+    cameras where the daemon and the planner think they are.
+    """
     from clutterscope.drivers.mock import SimulatedCell
 
     if sim.lamp_time_constant is None:
-        return SimulatedCell(sim.scenario, sim.seed, time_scale=sim.time_scale, follow=follow)
+        return SimulatedCell(
+            sim.scenario, sim.seed, time_scale=sim.time_scale, follow=follow, geometry=geometry
+        )
     return SimulatedCell(
         sim.scenario,
         sim.seed,
         time_scale=sim.time_scale,
         follow=follow,
+        geometry=geometry,
         lamp_time_constant=sim.lamp_time_constant,
     )
 

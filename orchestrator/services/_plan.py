@@ -24,6 +24,7 @@ import numpy.typing as npt
 from clutterscope.core import HOME_JOINTS, RAIL_TRAVEL, CellGeometry, Scene
 from clutterscope.planners import (
     ArmKinematics,
+    Box,
     CellModel,
     Planner,
     PushPlan,
@@ -34,6 +35,7 @@ from clutterscope.planners import (
 from clutterscope.plugins import PluginError, PluginRegistry
 
 from ..common import InputError
+from ..config import SafetyConfig
 from ._detect import Detection
 from ._staging import staged_output
 
@@ -45,8 +47,10 @@ __all__ = [
     "Planning",
     "build_planner",
     "cell_model_for",
+    "home_cell_model",
     "load_planning",
     "plan",
+    "safety_envelope",
     "save_planning",
     "simulated_cell_model",
 ]
@@ -128,16 +132,43 @@ class PlannedPush:
 
 def simulated_cell_model() -> CellModel:
     """The planner's model of the simulated cell (core's `CellGeometry`), arm at ToF home."""
+    return home_cell_model(CellGeometry())
+
+
+def home_cell_model(
+    geometry: CellGeometry, *, rail_limits: tuple[float, float] = RAIL_TRAVEL
+) -> CellModel:
+    """The planner's model of a cell with the arm and rail at its ToF home pose.
+
+    Raises:
+        InputError: If the home pose of `geometry` has no IK solution (a cell model that
+            places the arm where it cannot look down at the table).
+    """
     from clutterscope.drivers import Ur3eKinematics
 
-    geometry = CellGeometry()
     kinematics = Ur3eKinematics()
     home_rail, home_pose = geometry.tof_home()
     home = kinematics.inverse(home_pose, HOME_JOINTS)
     if not home.ok:
-        raise RuntimeError(f"the simulated cell's home pose has no IK solution: {home.status}")
+        raise InputError(f"the cell's ToF home pose has no IK solution ({home.status.value})")
     return cell_model_for(
-        geometry, joints=home.q, rail=home_rail, rail_limits=RAIL_TRAVEL, kinematics=kinematics
+        geometry, joints=home.q, rail=home_rail, rail_limits=rail_limits, kinematics=kinematics
+    )
+
+
+def safety_envelope(
+    cell: CellModel, safety: SafetyConfig, keep_out: tuple[Box, ...] = ()
+) -> SafetyEnvelope:
+    """The one envelope every motion and plan is checked against: the config's limits."""
+    return SafetyEnvelope(
+        cell,
+        clearance=safety.clearance,
+        push_height=safety.push_height,
+        link_clearance=safety.link_clearance,
+        keep_out=keep_out,
+        max_joint_speed=safety.max_joint_speed,
+        max_tool_speed=safety.max_tool_speed,
+        max_rail_speed=safety.max_rail_speed,
     )
 
 

@@ -12,6 +12,7 @@ from daemons import DaemonThread, daemon_config
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from clutterscope.orchestrator.cli import main
 from clutterscope.orchestrator.config import SettingsError, merged_settings
 
 pytestmark = pytest.mark.slow
@@ -165,3 +166,25 @@ def test_nothing_changed_and_the_daemon_still_answers(session, daemon):
     assert not list(daemon.config.run_store.path.iterdir())
     health = ask(session, f"clutterscope/{CELL}/orchestrator/health", None)
     assert json.loads(health.ok.payload.to_bytes())["ok"] is True
+
+
+def test_an_unsafe_start_is_refused_naming_the_rule_and_nothing_moves(session, daemon, capsys):
+    # A scan at 5 cm would drive the gripper tip 8 cm below the mat: refused at start.
+    before = snapshot(session)
+    unsafe = {"scan_height": 0.05, "scan_speed": 0.04, "pushes": 0}
+    reply = ask(
+        session,
+        f"clutterscope/{CELL}/orchestrator/rpc/start",
+        json.dumps({"settings": unsafe}).encode(),
+    )
+    assert reply.err is not None
+    body = json.loads(reply.err.payload.to_bytes())
+    assert body["code"] == "unsafe"
+    assert "clearance" in body["message"] and "\n" not in body["message"]
+    code = main(["cycle", "start", "--connect", daemon.endpoint, "--set", "scan_height=0.05"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0 and len(err) == 1
+    assert "refused by the safety envelope" in err[0] and "clearance" in err[0]
+    after = snapshot(session)
+    assert before == after and after["state"] == "IDLE" and after["run_id"] is None
+    assert not list(daemon.config.run_store.path.iterdir())

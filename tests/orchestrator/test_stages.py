@@ -596,3 +596,29 @@ async def test_a_full_cycle_scans_registers_detects_plans_pushes_and_measures_ex
     (listed,) = list_runs(tmp_path)
     assert listed.status == "succeeded" and listed.auc_roc == results["auc_roc"]
     assert math.isfinite(listed.exposure_change_pct)
+
+
+@pytest.mark.slow
+def test_plan_honours_the_configs_safety_and_geometry(scored_run, tmp_path, capsys):
+    import yaml
+
+    from clutterscope.orchestrator.cli import main
+
+    repo = Path(__file__).resolve().parents[2]
+    detect_dir = scored_run.path / "detect"
+    document = yaml.safe_load((repo / "deploy" / "clutterscope.yaml").read_text())
+    default = tmp_path / "default.yaml"
+    default.write_text(yaml.safe_dump(document))
+    document.setdefault("safety", {})["clearance"] = 0.5
+    strict = tmp_path / "strict.yaml"
+    strict.write_text(yaml.safe_dump(document))
+    verdicts = {}
+    for name, config in (("default", default), ("strict", strict)):
+        argv = ["plan", str(detect_dir), "--targets", "2", "--json", "--config", str(config)]
+        assert main([*argv, "--out", str(tmp_path / name)]) == 0
+        verdicts[name] = json.loads(capsys.readouterr().out)["plans"]
+    assert any(p["safe"] for p in verdicts["default"])
+    assert verdicts["strict"] and not any(p["safe"] for p in verdicts["strict"])
+    for entry in verdicts["strict"]:
+        if entry["status"] == "ok":
+            assert any("below the 500.0 mm allowed" in r for r in entry["reasons"])
