@@ -14,6 +14,7 @@ from ._errors import (
     InterlockTripped,
 )
 from ._faults import FaultConfig, FaultInjector
+from ._limits import ArmLimits, LimitedArm, LimitedRail, RailLimits, with_limits
 from ._protocol import (
     DEFAULT_TIMEOUT,
     LINE_BANDS,
@@ -44,6 +45,11 @@ from ._ur3e import (
 )
 
 __all__ = [
+    "ArmLimits",
+    "LimitedArm",
+    "LimitedRail",
+    "RailLimits",
+    "with_limits",
     "DEFAULT_TIMEOUT",
     "LINE_BANDS",
     "LINE_PIXELS",

@@ -19,10 +19,22 @@ SUBPACKAGES = (
     "orchestrator", "plugins", "drivers", "perception", "detectors", "planners", "sim", "core",
 )  # fmt: skip
 # Left out of the copy that the wheel is built from: local state, not sources.
-NOT_SOURCES = shutil.ignore_patterns(
+_LOCAL_STATE = shutil.ignore_patterns(
     ".git", ".venv", ".typecheck", "build", "dist", "*.egg-info", "__pycache__", ".*_cache",
-    ".hypothesis", "runs", "out",
+    ".hypothesis",
 )  # fmt: skip
+
+
+def NOT_SOURCES(directory: str, names: list[str]) -> set[str]:  # noqa: N802 -- used as a constant
+    """`copytree`'s ignore: local state anywhere, and the run folders at the top only.
+
+    `runs/` at the top is where `make demo` writes; `orchestrator/runs/` is a package.
+    """
+    ignored = set(_LOCAL_STATE(directory, names))
+    if Path(directory).resolve() == REPO:
+        ignored |= {name for name in names if name in ("runs", "out")}
+    return ignored
+
 
 pytestmark = pytest.mark.slow
 

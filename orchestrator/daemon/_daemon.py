@@ -59,6 +59,7 @@ from ..cycle import (
     preflight,
 )
 from ..runs import RunStore, RunStoreError, list_runs
+from ._driver_serve import limited
 from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
 
 __all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
@@ -245,7 +246,7 @@ class Daemon:
             if cell.clock.time_scale == 0:
                 bus.hold_time_during_requests(cell.clock)
             for kind in mocks:
-                device = getattr(cell, kind)
+                device = limited(kind, getattr(cell, kind), self.config)
                 node = DriverNode(bus, kind, device, backend="mock", enter=False)
                 await stack.enter_async_context(node)
                 self._cell_nodes.append(node)
@@ -258,7 +259,7 @@ class Daemon:
                 cls = self.registry.driver(kind, entry.backend)
             except PluginError as exc:
                 raise RuntimeError(f"drivers.{kind}: {exc}") from exc
-            plugin_device: Lifecycle = cls(**entry.params)
+            plugin_device: Lifecycle = limited(kind, cls(**entry.params), self.config)
             await stack.enter_async_context(
                 DriverNode(bus, kind, plugin_device, backend=entry.backend)
             )

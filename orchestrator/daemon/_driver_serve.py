@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
-from clutterscope.drivers import LampState, Lifecycle
+from clutterscope.drivers import ArmLimits, LampState, Lifecycle, RailLimits, with_limits
 from clutterscope.plugins import PluginError, load_registry
 
 from ..bus import Bus, DriverNode, TaskSet
@@ -156,7 +156,7 @@ async def serve_driver(
                 stack.push_async_callback(follower.aclose)
             cell = simulated_cell(sim, geometry=config.geometry.cell_geometry(), follow=follower)
             await stack.enter_async_context(cell)
-            device: Lifecycle = getattr(cell, kind)
+            device: Lifecycle = limited(kind, getattr(cell, kind), config)
             await stack.enter_async_context(
                 DriverNode(bus, kind, device, backend="mock", enter=False)
             )
@@ -167,7 +167,22 @@ async def serve_driver(
                 cls = load_registry().driver(kind, backend)
             except PluginError as exc:
                 raise InputError(f"drivers.{kind}: {exc}") from None
-            device = cls(**entry.params)
+            device = limited(kind, cls(**entry.params), config)
             await stack.enter_async_context(DriverNode(bus, kind, device, backend=backend))
         logger.info("serving %s (%s) for cell %r", kind, backend, node_config.cell)
         await stop.wait()
+
+
+def limited(kind: str, device: Any, config: DaemonConfig) -> Any:
+    """The device a node serves: an arm or rail wrapped in the node's own limits.
+
+    Defence in depth: whatever a request asks, the node refuses a joint target beyond the
+    limits and a joint, tool or rail speed above the configuration's ``safety:`` maxima.
+    """
+    safety = config.safety
+    arm = ArmLimits(max_joint_speed=safety.max_joint_speed, max_tool_speed=safety.max_tool_speed)
+    rail = None
+    if kind == "rail":
+        low, high = device.limits
+        rail = RailLimits(travel=(float(low), float(high)), max_speed=safety.max_rail_speed)
+    return with_limits(kind, device, arm=arm, rail=rail)
