@@ -40,6 +40,7 @@ from clutterscope.drivers import (
     Tof,
 )
 
+from ..config import problem_line
 from ._session import Bus, Request, RpcError, RpcHandler, Served, dumps
 from ._tasks import TaskSet
 from ._wire import encode_frame, encode_line
@@ -117,14 +118,15 @@ def describe_error(exc: BaseException) -> dict[str, Any]:
 
 
 def parse_params(model: type[Params], request: Request) -> Any:
-    """Validate a request against `model`; a failure is a `bad_request` error reply."""
+    """Validate a request against `model`; a failure is a `bad_request` error reply.
+
+    The reply's message is one line naming each field, in the words `config validate` uses
+    (``move_to: speed: Input should be greater than 0 (got -1)``).
+    """
     try:
         return model.model_validate(request.params)
     except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or '(request)'}: {e['msg']}" for e in exc.errors()
-        )
-        raise RpcError("bad_request", f"{request.verb}: {problems}") from None
+        raise RpcError("bad_request", f"{request.verb}: {problem_line(exc)}") from None
 
 
 class DriverNode:

@@ -401,6 +401,11 @@ class Bus:
                 except (ValueError, UnicodeDecodeError) as exc:
                     reply_error(query, "bad_request", f"the request is not JSON ({exc})")
                     return
+                except RecursionError:
+                    # JSON nested deeper than the interpreter's recursion limit: uncaught, it
+                    # would end this callback on Zenoh's thread and the caller get no reply.
+                    reply_error(query, "bad_request", "the request is nested too deeply")
+                    return
             if not isinstance(params, dict):
                 reply_error(query, "bad_request", "the request must be a JSON object")
                 return
@@ -554,7 +559,7 @@ class Bus:
         for _, data, _ in replies:
             try:
                 body = json.loads(data)
-            except ValueError:
+            except (ValueError, RecursionError):  # not an error object we can read
                 body = None
             if isinstance(body, dict) and "code" in body:
                 detail = {k: v for k, v in body.items() if k not in ("code", "message")}

@@ -10,6 +10,7 @@ from ._config import (
     ZenohSettings,
     default_config,
     load_config,
+    parse_value,
     read_zenoh_file,
     zenoh_config,
     zenoh_message,
@@ -18,6 +19,7 @@ from ._settings import (
     CycleSettings,
     SettingsError,
     merged_settings,
+    problem_line,
 )
 
 __all__ = [
@@ -30,6 +32,8 @@ __all__ = [
     "default_config",
     "load_config",
     "merged_settings",
+    "parse_value",
+    "problem_line",
     "read_zenoh_file",
     "zenoh_config",
     "zenoh_message",

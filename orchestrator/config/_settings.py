@@ -7,7 +7,8 @@ merged over that section with the same model (`merged_settings`), so a file that
 setting a start refuses is refused by ``config validate`` with the same words.
 
 `problems` formats a pydantic `ValidationError` as one ``place: problem`` line per error,
-for the configuration's messages and the start rpc's alike.
+for the configuration's messages; `problem_line` joins them into the one line a bus error
+reply or a CLI error carries.
 
 This module imports only pydantic, the standard library and `clutterscope.core`: the client
 commands (``config validate``) load it without the stages' heavy libraries.
@@ -28,6 +29,7 @@ __all__ = [
     "SettingsError",
     "StrictModel",
     "merged_settings",
+    "problem_line",
     "problems",
 ]
 
@@ -147,6 +149,16 @@ def _location(loc: tuple[int | str, ...]) -> str:
     return text
 
 
+# A value quoted in a problem is cut to this many characters: a request may carry a megabyte
+# string, and the line must stay a line.
+_SHOWN = 80
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= _SHOWN else f"{text[: _SHOWN - 3]}..."
+
+
 def problems(exc: ValidationError) -> list[str]:
     """One ``place: problem`` line per validation error (a whole-model rule: the problem)."""
     lines = []
@@ -161,10 +173,18 @@ def problems(exc: ValidationError) -> list[str]:
             problem = error["msg"].removeprefix("Value error, ")
             secret = bool(error["loc"]) and error["loc"][-1] == "password"
             if error["loc"] and not secret and not isinstance(error["input"], dict | list):
-                problem += f" (got {error['input']!r})"
+                problem += f" (got {_shown(error['input'])})"
         # A whole-model rule (pydantic's empty location) names its keys in its own message.
         lines.append(f"{place}: {problem}" if error["loc"] else problem)
     return lines
+
+
+def problem_line(exc: ValidationError) -> str:
+    """The problems of `exc` as one line, ``; ``-separated (a bus reply, a CLI error).
+
+    A validator's own message may span lines; it is folded, so the result is one line.
+    """
+    return "; ".join(" ".join(line.split()) for line in problems(exc))
 
 
 def merged_settings(base: CycleSettings, overrides: Mapping[str, Any]) -> CycleSettings:

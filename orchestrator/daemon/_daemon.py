@@ -371,7 +371,8 @@ class Daemon:
             # accepts, a start without settings accepts, and problems read the same.
             settings = merged_settings(self.config.cycle, params.settings)
         except SettingsError as exc:
-            message = "\n".join(f"settings: {line}" for line in exc.problems)
+            # One line: the CLI prints the reply as one error line.
+            message = "; ".join(f"settings: {line}" for line in exc.problems)
             raise RpcError("bad_request", message) from None
         for name, lookup in (
             (settings.detector, self.registry.detector),

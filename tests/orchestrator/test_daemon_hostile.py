@@ -151,8 +151,46 @@ def test_a_start_refuses_settings_in_the_words_of_config_validate(session, daemo
         assert reply.err is not None, f"start accepted {bad}"
         body = json.loads(reply.err.payload.to_bytes())
         assert body["code"] == "bad_request"
-        assert body["message"] == "\n".join(f"settings: {p}" for p in exc.value.problems)
+        assert body["message"] == "; ".join(f"settings: {p}" for p in exc.value.problems)
     assert body["message"].startswith("settings: pushs: unknown key")
+
+
+def test_several_bad_settings_are_one_line_naming_each_field(session, daemon):
+    payload = json.dumps({"settings": {"pushes": -1, "passes": 0}}).encode()
+    reply = ask(session, f"clutterscope/{CELL}/orchestrator/rpc/start", payload)
+    body = json.loads(reply.err.payload.to_bytes())
+    assert body["code"] == "bad_request"
+    assert body["message"] == (
+        "settings: pushes: Input should be greater than or equal to 0 (got -1); "
+        "settings: passes: Input should be greater than or equal to 1 (got 0)"
+    )
+
+
+def test_a_bad_request_names_its_field_in_one_line(session, daemon):
+    payload = json.dumps({"position": 0.1, "speed": -1, "timeout": "x" * 10_000}).encode()
+    reply = ask(session, f"clutterscope/{CELL}/rail/rpc/move_to", payload)
+    body = json.loads(reply.err.payload.to_bytes())
+    assert body["code"] == "bad_request"
+    message = body["message"]
+    assert message.startswith("move_to: ")
+    assert "speed: Input should be greater than 0 (got -1)" in message
+    assert "timeout: Input should be a valid number" in message
+    assert "\n" not in message and len(message) < 400  # the long value is cut short
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [b"[" * 200_000, b'{"a":' * 200_000, b'{"settings": ' + b"[" * 200_000],
+    ids=["list", "object", "settings"],
+)
+def test_json_nested_too_deeply_gets_a_bad_request_reply(session, daemon, payload):
+    # json.loads raises RecursionError on Zenoh's callback thread: no reply at all, before.
+    for component, verb in [("orchestrator", "start"), ("rail", "move_to"), ("sim", "describe")]:
+        reply = ask(session, f"clutterscope/{CELL}/{component}/rpc/{verb}", payload)
+        body = json.loads(reply.err.payload.to_bytes())
+        assert body == {"code": "bad_request", "message": "the request is nested too deeply"}
+    status = ask(session, f"clutterscope/{CELL}/orchestrator/rpc/status", None)
+    assert json.loads(status.ok.payload.to_bytes())["state"] == "IDLE"  # still serving
 
 
 def test_nothing_changed_and_the_daemon_still_answers(session, daemon):
