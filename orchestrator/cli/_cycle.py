@@ -13,6 +13,7 @@ import argparse
 import asyncio
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -162,10 +163,31 @@ def _run(main: Callable[[], Coroutine[Any, Any, T]]) -> T:
     return asyncio.run(main())
 
 
+# The client's options, as `ZenohSettings` names the fields they fill.
+_OPTION_OF_FIELD = {
+    "connect": "--connect",
+    "user": "--user",
+    "password_env": "--password-env",
+}
+
+
 def _client(args: argparse.Namespace) -> Any:
+    from pydantic import ValidationError
+
     from ..bus import DaemonClient
     from ..config import ZenohSettings, load_config, zenoh_config
 
+    # `asyncio.timeout(nan)` fails deep in the loop and a negative timeout as "negative
+    # timeout": refuse both here, in the option's words.
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise UserError(f"--timeout must be a finite number of seconds > 0, got {args.timeout}")
+    if args.user is not None and args.password_env is None:
+        raise UserError(
+            f"--user {args.user} needs --password-env VAR, the environment variable that holds "
+            "the password"
+        )
+    if args.password_env is not None and args.user is None:
+        raise UserError("--password-env needs --user, the user the password belongs to")
     cell = args.cell
     endpoints = args.connect
     if args.config is not None:
@@ -175,16 +197,25 @@ def _client(args: argparse.Namespace) -> Any:
             endpoints = config.zenoh.connect or [
                 e.replace("0.0.0.0", "127.0.0.1") for e in config.zenoh.listen
             ]
-    settings = ZenohSettings.model_validate(
-        {
-            "mode": "client" if args.config is not None and args.user else "peer",
-            "listen": [],
-            "connect": endpoints or [_DEFAULT_ENDPOINT],
-            "multicast_scouting": False,
-            "user": args.user,
-            "password_env": args.password_env,
-        }
-    )
+    try:
+        settings = ZenohSettings.model_validate(
+            {
+                "mode": "client" if args.config is not None and args.user else "peer",
+                "listen": [],
+                "connect": endpoints or [_DEFAULT_ENDPOINT],
+                "multicast_scouting": False,
+                "user": args.user,
+                "password_env": args.password_env,
+            }
+        )
+    except ValidationError as exc:
+        problems = []
+        for error in exc.errors(include_url=False):
+            field = str(error["loc"][0]) if error["loc"] else ""
+            option = _OPTION_OF_FIELD.get(field, field)
+            problem = str(error["msg"]).removeprefix("Value error, ")
+            problems.append(f"{option}: {problem}" if option else problem)
+        raise UserError("; ".join(problems)) from None
     return DaemonClient(zenoh_config(settings), cell or "sim-cell", timeout=args.timeout)
 
 
@@ -275,7 +306,7 @@ def _cmd_config_validate(args: argparse.Namespace) -> int:
 
 
 def _settings(items: list[str]) -> dict[str, Any]:
-    import yaml
+    from ..config import parse_value
 
     out: dict[str, Any] = {}
     for item in items:
@@ -283,10 +314,8 @@ def _settings(items: list[str]) -> dict[str, Any]:
         key = key.strip().removeprefix("cycle.")
         if not sep or not key:
             raise UserError(f"--set {item!r}: expected KEY=VALUE, e.g. detector=rx")
-        try:
-            out[key] = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise UserError(f"--set {key}: not a YAML value ({exc})") from None
+        # Read as the daemon's own --set reads a value, so a bad one is one line here too.
+        out[key] = parse_value(text, what=f"--set {key}")
     return out
 
 

@@ -65,6 +65,7 @@ __all__ = [
     "default_config",
     "load_config",
     "load_driver_node_config",
+    "parse_value",
     "read_zenoh_file",
     "resolve_zenoh_paths",
     "zenoh_config",
@@ -352,11 +353,8 @@ class DaemonConfig(_Model):
             parts = key.strip().split(".")
             if not sep or not all(parts):
                 raise InputError(f"--set {item!r}: expected key=value, e.g. cycle.pushes=1")
-            try:
-                value = _parse_yaml(text)
-            except yaml.YAMLError as exc:
-                # The key only: the value may be a password.
-                raise InputError(f"--set {key}: not a YAML value: {_yaml_problem(exc)}") from None
+            # The key only in a message: the value may be a password.
+            value = parse_value(text, what=f"--set {key}")
             node: dict[str, Any] = data
             shape: Any = full
             for depth, part in enumerate(parts[:-1]):
@@ -442,16 +440,49 @@ _UniqueKeyLoader.add_constructor(
 )
 
 
+class _TooDeepError(Exception):
+    """YAML nested deeper than the parser's recursion can follow."""
+
+
 def _parse_yaml(text: str) -> Any:
-    return yaml.load(text, Loader=_UniqueKeyLoader)
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)
+    except RecursionError:
+        # PyYAML composes nested nodes recursively: thousands of levels of `[[[...` end in
+        # a RecursionError, which would otherwise escape as a traceback.
+        raise _TooDeepError from None
+
+
+def parse_value(text: str, *, what: str) -> Any:
+    """One ``--set`` value, read as YAML (``1`` a number, ``[a, b]`` a list, ``null`` None).
+
+    Args:
+        text: The text after ``=``.
+        what: Where it came from, for the message (``--set cycle.passes``); never the value,
+            which may be a password.
+
+    Raises:
+        InputError: Not YAML, or nested too deeply; one line.
+    """
+    try:
+        return _parse_yaml(text)
+    except yaml.YAMLError as exc:
+        raise InputError(f"{what}: not a YAML value: {_yaml_problem(exc)}") from None
+    except _TooDeepError:
+        raise InputError(f"{what}: not a YAML value: nested too deeply") from None
 
 
 def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """One line: PyYAML's own text quotes the offending line under a caret."""
     if isinstance(exc, yaml.MarkedYAMLError):
         mark = exc.problem_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
         return f"{where}{exc.problem or exc.context}"
-    return str(exc)
+    if isinstance(exc, yaml.reader.ReaderError):  # a control character, e.g. a NUL byte
+        character = exc.character
+        code = ord(character) if isinstance(character, str) else int(character)
+        return f"character #x{code:04x} at offset {exc.position}: {exc.reason}"
+    return " ".join(str(exc).split())
 
 
 def _validate(model: type[_M], data: Any, source: str, base_dir: Path | None = None) -> _M:
@@ -480,10 +511,17 @@ def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise InputError(f"cannot read the configuration {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"{path}: not a text file (not UTF-8: byte 0x{exc.object[exc.start]:02x} at offset "
+            f"{exc.start}); a configuration is YAML text"
+        ) from None
     try:
         data = _parse_yaml(text)
     except yaml.YAMLError as exc:
         raise InputError(f"{path}: not valid YAML: {_yaml_problem(exc)}") from None
+    except _TooDeepError:
+        raise InputError(f"{path}: not valid YAML: nested too deeply") from None
     if not isinstance(data, dict):
         found = "nothing" if data is None else type(data).__name__
         raise InputError(

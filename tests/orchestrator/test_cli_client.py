@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 
 import pytest
 from buses import free_port
@@ -49,6 +50,57 @@ def test_refused_verbs_are_one_line_on_stderr_and_exit_2(daemon):
     assert bad.returncode == 2 and "nope" in bad.stderr
     status = cli("cycle", "status", "--json", endpoint=daemon.endpoint)
     assert json.loads(status.stdout)["state"] == "IDLE"  # nothing started
+
+
+def one_line_error(result: subprocess.CompletedProcess[str]) -> str:
+    """The one error line of a refused command (exit 2, no traceback)."""
+    assert result.returncode == 2, result
+    assert "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.count("\n") == 1, result.stderr
+    assert result.stderr.startswith("clutterscope: error: "), result.stderr
+    return result.stderr.removeprefix("clutterscope: error: ").strip()
+
+
+def test_an_unknown_scenario_is_refused_at_once(daemon):
+    started = time.monotonic()
+    result = cli("cycle", "start", "--scenario", "nope", endpoint=daemon.endpoint)
+    line = one_line_error(result)
+    assert line.startswith("start: unknown scenario 'nope'; choose from ")
+    assert line.endswith("[unknown_scenario]")
+    assert time.monotonic() - started < 5.0  # a refusal, not the client's request timeout
+    status = cli("cycle", "status", "--json", endpoint=daemon.endpoint)
+    assert json.loads(status.stdout)["state"] == "IDLE"
+
+
+def test_several_bad_settings_are_one_line(daemon):
+    result = cli(
+        "cycle", "start", "--set", "pushes=-1", "--set", "passes=0", endpoint=daemon.endpoint
+    )
+    line = one_line_error(result)
+    assert "settings: pushes: Input should be greater than or equal to 0 (got -1); " in line
+    assert "settings: passes: Input should be greater than or equal to 1 (got 0)" in line
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ("cycle", "status", "--connect", "garbage"),
+            "--connect: 'garbage' is not a Zenoh endpoint such as 'tcp/127.0.0.1:7447'",
+        ),
+        (("cycle", "status", "--user", "bob"), "--user bob needs --password-env VAR"),
+        (("drivers", "--password-env", "PW"), "--password-env needs --user"),
+        (("cycle", "status", "--timeout", "nan"), "--timeout must be a finite number of seconds"),
+        (("cycle", "pause", "--timeout", "-1"), "--timeout must be a finite number of seconds"),
+        (
+            ("cycle", "start", "--set", "passes=[1"),
+            "--set passes: not a YAML value: line 1, column 3: expected ',' or ']'",
+        ),
+    ],
+    ids=["connect", "user", "password-env", "timeout-nan", "timeout-negative", "set-yaml"],
+)
+def test_bad_client_options_are_one_line_before_anything_is_sent(args, message):
+    assert one_line_error(cli(*args)).startswith(message)
 
 
 def test_no_daemon_is_a_clear_error():

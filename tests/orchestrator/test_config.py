@@ -343,6 +343,30 @@ def test_a_missing_file_is_a_user_error(tmp_path: Path) -> None:
         load_config(tmp_path / "nothing.yaml")
 
 
+@pytest.mark.parametrize(
+    ("content", "problem"),
+    [
+        (bytes(range(256)) * 8, "not a text file (not UTF-8: byte 0x80 at offset 128)"),
+        (b"cell: a\n\x00\x01", "not valid YAML: character #x0000 at offset 8"),
+        (b"cell: " + b"[" * 5000, "not valid YAML: nested too deeply"),
+        (b"cell: " + b"{a: " * 5000, "not valid YAML: nested too deeply"),
+    ],
+    ids=["binary", "nul", "deep-list", "deep-mapping"],
+)
+def test_a_file_that_is_not_yaml_text_is_one_line_at_the_cli(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], content: bytes, problem: str
+) -> None:
+    path = tmp_path / "cell.yaml"
+    path.write_bytes(content)
+    with pytest.raises(InputError) as exc:
+        load_config(path)
+    assert str(exc.value).startswith(f"{path}: {problem}")
+    assert main(["config", "validate", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"clutterscope: error: {path}: {problem}")
+    assert "Traceback" not in err
+
+
 # --- defaults and overrides ---------------------------------------------------------------
 
 
@@ -415,6 +439,8 @@ def test_overriding_the_mode_to_client_follows_the_client_default() -> None:
         ("cycle.pushes", "--set 'cycle.pushes': expected key=value"),
         ("cycle..pushes=1", "--set 'cycle..pushes=1': expected key=value"),
         ("zenoh.password=[unclosed", "--set zenoh.password: not a YAML value"),
+        ("cycle.passes=[1", "--set cycle.passes: not a YAML value: line 1, column 3: expected"),
+        ("cycle.detector_params=" + "[" * 5000, "--set cycle.detector_params: not a YAML value"),
     ],
 )
 def test_a_bad_override_is_a_user_error(override: str, message: str) -> None:
@@ -422,6 +448,7 @@ def test_a_bad_override_is_a_user_error(override: str, message: str) -> None:
         default_config().with_overrides([override])
     assert str(exc.value).startswith(message)
     assert "unclosed" not in str(exc.value)
+    assert "\n" not in str(exc.value)
 
 
 # --- driver nodes -------------------------------------------------------------------------
