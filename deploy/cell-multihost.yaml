@@ -68,5 +68,4 @@ lamp_policy: off_on_fault
 timeouts:
   request: 2.0
   stop: 2.0
-  liveliness_grace: 3.0           # links off the host: allow for a lost packet or two
   stage: 900.0

@@ -69,5 +69,4 @@ lamp_policy: keep_on              # keep_on | off_on_fault | off_after_cycle
 timeouts:
   request: 2.0                    # one bus request
   stop: 2.0                       # a safe-state action (stop, lamp off)
-  liveliness_grace: 1.0           # a remote driver's token may be missing this long
   stage: 900.0                    # one cycle stage (prepare: plus the lamp warm-up); an overrun faults the cycle

@@ -276,11 +276,26 @@ class TimeoutsConfig(_Model):
     """One bus request (a driver rpc, a status query), s."""
     stop: float = Field(default=2.0, gt=0.0)
     """A safe-state action (arm and rail stop, lamp off), s."""
-    liveliness_grace: float = Field(default=1.0, gt=0.0)
-    """How long a remote driver's liveliness token may be missing before it counts as lost, s."""
     stage: float = Field(default=900.0, gt=0.0)
     """One cycle stage (prepare, scan, ..., report), s, not counting time paused; prepare also
     gets the lamp warm-up bound. A stage that overruns it is cancelled and faults the cycle."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_liveliness_grace(cls, data: Any) -> Any:
+        # `liveliness_grace` was validated and never read. It is removed rather than made to
+        # delay the fault: Zenoh withdraws a token only when the session closes or its lease
+        # runs out (a lost packet does not), so the lease already is the grace; and a node
+        # stops its device the moment the orchestrator's token goes, so after a flap the
+        # command in flight has been stopped and the cycle could not go on anyway. A file
+        # that still sets it is told so, rather than "unknown key".
+        if isinstance(data, dict) and "liveliness_grace" in data:
+            raise ValueError(
+                "liveliness_grace is no longer a setting: a lost driver token faults the cycle "
+                "at once; tune Zenoh's lease (transport/link/tx/lease, ms, in the Zenoh JSON5 "
+                "file) for how long a silent link counts as alive, and remove this key"
+            )
+        return data
 
 
 def _default_drivers() -> DriversConfig:

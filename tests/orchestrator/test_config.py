@@ -20,6 +20,7 @@ from clutterscope.orchestrator.config._config import (
     DRIVER_KINDS,
     DaemonConfig,
     SafetyConfig,
+    TimeoutsConfig,
     ZenohSettings,
     default_config,
     load_config,
@@ -191,6 +192,19 @@ def test_each_problem_is_one_line(tmp_path: Path) -> None:
             f"{path}: cycle.pushes: Input should be greater than or equal to 0 (got -1)",
         ]
     )
+
+
+def test_liveliness_grace_is_refused_with_its_reason(tmp_path: Path) -> None:
+    # It was validated and never read; it is gone, and a file that sets it is told why.
+    data = _sample()
+    data["timeouts"]["liveliness_grace"] = 1.0
+    path = _write(tmp_path, data)
+    with pytest.raises(InputError) as exc:
+        load_config(path)
+    (line,) = _problems(exc)
+    assert line.startswith(f"{path}: timeouts: liveliness_grace is no longer a setting: ")
+    assert "transport/link/tx/lease" in line
+    assert "liveliness_grace" not in TimeoutsConfig.model_fields
 
 
 def test_cell_and_drivers_are_required(tmp_path: Path) -> None:
