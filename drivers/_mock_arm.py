@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 from pydantic import BaseModel, ConfigDict, Field
 
 from clutterscope.core import HOME_JOINTS
@@ -261,6 +260,8 @@ class MockArm(MockDevice):
         q0 = self.joints
         start = self.kinematics.forward(q0)
         distance = float(np.linalg.norm(target[:3, 3] - start[:3, 3]))
+        import pinocchio as pin  # on first use: the registry lists this class without it
+
         rotation = pin.log3(start[:3, :3].T @ target[:3, :3])
         angle = float(np.linalg.norm(rotation))
         steps = max(
@@ -303,6 +304,8 @@ class MockArm(MockDevice):
         steps: int,
     ) -> FloatArray:
         """Joints (steps + 1, 6) along the straight line, each IK warm-started from the last."""
+        import pinocchio as pin  # on first use: the registry lists this class without it
+
         path = np.empty((steps + 1, 6))
         path[0] = q0
         for k in range(1, steps + 1):

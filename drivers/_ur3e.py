@@ -23,10 +23,13 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 
 from clutterscope import core
 from clutterscope.core import JOINT_NAMES, RAIL_TRAVEL, UR3E_DH, DhParameters, dh_frames
+
+# _PIN: pinocchio is imported where it is used, not with the module: the plugin registry
+# imports the mock arm (and so this module) to list its class and check a configuration's
+# `drivers.arm.params`, and `config validate` must not pay for the robot library to do it.
 
 __all__ = [
     "IK_MAX_ITERATIONS",
@@ -149,6 +152,8 @@ def build_ur3e_model(*, with_rail: bool = False, dh: DhParameters = UR3E_DH) -> 
     Returns:
         A `pinocchio.Model`; q is (6,) or, with the rail, (7,) with the rail position first.
     """
+    import pinocchio as pin  # see `_PIN`
+
     model = pin.Model()
     model.name = "ur3e_on_rail" if with_rail else "ur3e"
     parent = 0
@@ -255,6 +260,8 @@ class Ur3eKinematics:
         Returns:
             base_T_tool (4, 4) in the base frame (the rail's zero frame with the rail).
         """
+        import pinocchio as pin  # see `_PIN`
+
         data = self.model.createData()
         pin.framesForwardKinematics(self.model, data, self._as_q(q))
         return np.asarray(data.oMf[self.tool_frame].homogeneous, dtype=float).copy()
@@ -295,6 +302,8 @@ class Ur3eKinematics:
             ValueError: If `base_T_tool` is not a finite 4 x 4 matrix or `q_seed` has the
                 wrong length.
         """
+        import pinocchio as pin  # see `_PIN`
+
         target_matrix = np.asarray(base_T_tool, dtype=float)
         seed = self._as_q(q_seed)
         if target_matrix.shape != (4, 4) or not np.all(np.isfinite(target_matrix)):
@@ -329,6 +338,8 @@ class Ur3eKinematics:
         return IkResult(best.status, best.q, best.position_error, best.rotation_error, total)
 
     def _solve_from(self, target: Any, start: FloatArray, seed: FloatArray) -> IkResult:
+        import pinocchio as pin  # see `_PIN`
+
         model = self.model
         data = model.createData()
         q = start.copy()
