@@ -15,6 +15,7 @@ import logging
 import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -31,11 +32,11 @@ from ._errors import (
     InterlockTripped,
 )
 from ._faults import FaultConfig
-from ._mock_base import MockDevice
+from ._mock_base import MockDevice, MockParams
 from ._protocol import DEFAULT_TIMEOUT, DeviceKind
 from ._ur3e import POSITION_LIMITS, SPEED_LIMITS, IkStatus, Ur3eKinematics
 
-__all__ = ["HOME_JOINTS", "MockArm", "MockArmConfig", "MotionObserver"]
+__all__ = ["HOME_JOINTS", "MockArm", "MockArmParams", "MockArmConfig", "MotionObserver"]
 
 logger = logging.getLogger(__name__)
 
@@ -111,6 +112,14 @@ class _Trajectory:
         return cls(np.array([time]), q.reshape(1, 6).copy())
 
 
+class MockArmParams(MockParams):
+    """``drivers.arm.params`` of the mock backend: its fault knobs."""
+
+    fault_operations: ClassVar[frozenset[str]] = frozenset(
+        {"move_joints", "move_line", "clear_protective_stop"}
+    )
+
+
 class MockArm(MockDevice):
     """A simulated UR3e in its controller's base frame.
 
@@ -133,6 +142,7 @@ class MockArm(MockDevice):
     """
 
     kind: DeviceKind = "arm"
+    params_model: ClassVar[type[MockParams]] = MockArmParams
 
     def __init__(
         self,

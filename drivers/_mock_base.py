@@ -9,14 +9,16 @@ import logging
 import math
 from enum import Enum
 from types import TracebackType
-from typing import Self
+from typing import ClassVar, Self
+
+from pydantic import BaseModel, ConfigDict, field_validator
 
 from ._clock import Clock, SimClock
 from ._errors import DriverError
 from ._faults import FaultConfig, FaultInjector
 from ._protocol import DeviceKind
 
-__all__ = ["MockDevice"]
+__all__ = ["MockDevice", "MockParams"]
 
 logger = logging.getLogger(__name__)
 
@@ -28,6 +30,36 @@ class _Lifetime(Enum):
     NEW = "new"
     OPEN = "open"
     CLOSED = "closed"
+
+
+class MockParams(BaseModel):
+    """``drivers.<kind>.params`` of the ``mock`` backend: its fault knobs, for fault drills.
+
+    The simulated cell sets everything else a mock has from the configuration's
+    ``simulation`` section; the knobs are the only thing a configuration sets per device, e.g.
+    ``drivers.arm.params: {faults: {fail_on_call: 1, operations: [move_line]}}``. Each kind's
+    model names the operations its mock counts, so that a drill naming one the device never
+    performs (a typo) is refused rather than never firing.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    fault_operations: ClassVar[frozenset[str]] = frozenset()
+    """The operation names the kind's mock counts (what `FaultConfig.operations` may name)."""
+
+    faults: FaultConfig = FaultConfig()
+    """The fault knobs (`FaultConfig`); none by default."""
+
+    @field_validator("faults")
+    @classmethod
+    def _known_operations(cls, faults: FaultConfig) -> FaultConfig:
+        unknown = sorted((faults.operations or frozenset()) - cls.fault_operations)
+        if unknown:
+            raise ValueError(
+                f"operations {unknown} are not operations of this device; it counts "
+                f"{sorted(cls.fault_operations)}"
+            )
+        return faults
 
 
 class MockDevice:
@@ -42,6 +74,8 @@ class MockDevice:
 
     kind: DeviceKind
     name: str = "mock"
+    params_model: ClassVar[type[MockParams]] = MockParams
+    """What a configuration's ``drivers.<kind>.params`` may set (each kind's subclass)."""
 
     def __init__(
         self, *, clock: Clock | None, faults: FaultConfig, device: str | None = None

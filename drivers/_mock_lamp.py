@@ -6,16 +6,17 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from ._clock import Clock
 from ._errors import DriverCommandError, DriverTimeoutError
 from ._faults import FaultConfig
-from ._mock_base import MockDevice
+from ._mock_base import MockDevice, MockParams
 from ._protocol import DEFAULT_TIMEOUT, DeviceKind, LampState
 
-__all__ = ["MockLamp", "MockLampConfig"]
+__all__ = ["MockLamp", "MockLampParams", "MockLampConfig"]
 
 logger = logging.getLogger(__name__)
 
@@ -40,6 +41,14 @@ class MockLampConfig(BaseModel):
     """Fault knobs; operations are `ensure_on`, `ensure_off`, `wait_for_warm`."""
 
 
+class MockLampParams(MockParams):
+    """``drivers.lamp.params`` of the mock backend: its fault knobs."""
+
+    fault_operations: ClassVar[frozenset[str]] = frozenset(
+        {"ensure_on", "ensure_off", "wait_for_warm"}
+    )
+
+
 class MockLamp(MockDevice):
     """A lamp whose output rises as `1 - (1 - f0) exp(-t / tau)` after switch-on.
 
@@ -53,6 +62,7 @@ class MockLamp(MockDevice):
     """
 
     kind: DeviceKind = "lamp"
+    params_model: ClassVar[type[MockParams]] = MockLampParams
 
     def __init__(
         self,

@@ -8,6 +8,7 @@ import asyncio
 import logging
 import math
 from collections.abc import AsyncGenerator, Awaitable, Callable
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -16,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from ._clock import Clock
 from ._errors import DriverCommandError, DriverTimeoutError
 from ._faults import FaultConfig
-from ._mock_base import MockDevice
+from ._mock_base import MockDevice, MockParams
 from ._protocol import (
     DEFAULT_TIMEOUT,
     LINE_BANDS,
@@ -27,7 +28,13 @@ from ._protocol import (
 )
 from ._synthetic import FlatLineRenderer
 
-__all__ = ["DarkRenderer", "LineRenderer", "MockPushbroom", "MockPushbroomConfig"]
+__all__ = [
+    "DarkRenderer",
+    "LineRenderer",
+    "MockPushbroom",
+    "MockPushbroomParams",
+    "MockPushbroomConfig",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -73,6 +80,12 @@ class MockPushbroomConfig(BaseModel):
 _FRAME_BUFFER = 1024
 
 
+class MockPushbroomParams(MockParams):
+    """``drivers.pushbroom.params`` of the mock backend: its fault knobs."""
+
+    fault_operations: ClassVar[frozenset[str]] = frozenset({"lines", "dark_reference"})
+
+
 class MockPushbroom(MockDevice):
     """A pushbroom camera that streams one line per exposure while the rail moves.
 
@@ -94,6 +107,7 @@ class MockPushbroom(MockDevice):
     """
 
     kind: DeviceKind = "pushbroom"
+    params_model: ClassVar[type[MockParams]] = MockPushbroomParams
 
     def __init__(
         self,

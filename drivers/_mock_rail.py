@@ -7,16 +7,17 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ._clock import Clock
 from ._errors import DriverCommandError, DriverConnectError, DriverError, DriverTimeoutError
 from ._faults import FaultConfig
-from ._mock_base import MockDevice
+from ._mock_base import MockDevice, MockParams
 from ._protocol import DEFAULT_TIMEOUT, DeviceKind
 
-__all__ = ["MockRail", "MockRailConfig"]
+__all__ = ["MockRail", "MockRailParams", "MockRailConfig"]
 
 logger = logging.getLogger(__name__)
 
@@ -71,6 +72,12 @@ class _Segment:
         return self.start + math.copysign(travelled, self.end - self.start)
 
 
+class MockRailParams(MockParams):
+    """``drivers.rail.params`` of the mock backend: its fault knobs."""
+
+    fault_operations: ClassVar[frozenset[str]] = frozenset({"home", "move_to", "wait_for_idle"})
+
+
 class MockRail(MockDevice):
     """A rail that must be homed before it moves, with soft limits and a speed limit.
 
@@ -85,6 +92,7 @@ class MockRail(MockDevice):
     """
 
     kind: DeviceKind = "rail"
+    params_model: ClassVar[type[MockParams]] = MockRailParams
 
     def __init__(
         self,

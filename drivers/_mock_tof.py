@@ -7,16 +7,17 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Awaitable, Callable
+from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from ._clock import Clock
 from ._faults import FaultConfig
-from ._mock_base import MockDevice
+from ._mock_base import MockDevice, MockParams
 from ._protocol import DEFAULT_TIMEOUT, DeviceKind, TofFrame
 from ._synthetic import FlatTofRenderer
 
-__all__ = ["FrameRenderer", "MockTof", "MockTofConfig"]
+__all__ = ["FrameRenderer", "MockTof", "MockTofParams", "MockTofConfig"]
 
 logger = logging.getLogger(__name__)
 
@@ -39,6 +40,12 @@ class MockTofConfig(BaseModel):
     """Fault knobs; the operation is `capture` (depth is the data a data fault corrupts)."""
 
 
+class MockTofParams(MockParams):
+    """``drivers.tof.params`` of the mock backend: its fault knobs."""
+
+    fault_operations: ClassVar[frozenset[str]] = frozenset({"capture"})
+
+
 class MockTof(MockDevice):
     """An RGB-D camera returning the injected renderer's frames, stamped with the clock.
 
@@ -51,6 +58,7 @@ class MockTof(MockDevice):
     """
 
     kind: DeviceKind = "tof"
+    params_model: ClassVar[type[MockParams]] = MockTofParams
 
     def __init__(
         self,

@@ -1,8 +1,10 @@
 """The `mock` backends: every device kind on simulated time, with fault knobs.
 
 `MOCK_DRIVERS` lists the classes for the plugin registry's `clutterscope_drivers()` hook; each
-has `kind` and `name = "mock"`. The pushbroom and ToF mocks take renderer callables, so the
-simulated workcell plugs in without this module importing it.
+has `kind`, `name = "mock"` and `params_model`, the model of its ``drivers.<kind>.params``
+(`MockParams`: the fault knobs, for fault drills from a configuration). The pushbroom and
+ToF mocks take renderer callables, so the simulated workcell plugs in without this module
+importing it.
 
 `SimulatedCell` wires the five mocks to one simulated workcell of `clutterscope.sim`; it is
 imported on first use, so that importing this module for `MOCK_DRIVERS` does not start the
@@ -17,12 +19,13 @@ from typing import TYPE_CHECKING
 
 from clutterscope.core import CellGeometry, ScanPose
 
-from ._mock_arm import HOME_JOINTS, MockArm, MockArmConfig, MotionObserver
-from ._mock_base import MockDevice
-from ._mock_lamp import MockLamp, MockLampConfig
-from ._mock_pushbroom import LineRenderer, MockPushbroom, MockPushbroomConfig
-from ._mock_rail import MockRail, MockRailConfig
-from ._mock_tof import FrameRenderer, MockTof, MockTofConfig
+from ._faults import FaultConfig
+from ._mock_arm import HOME_JOINTS, MockArm, MockArmConfig, MockArmParams, MotionObserver
+from ._mock_base import MockDevice, MockParams
+from ._mock_lamp import MockLamp, MockLampConfig, MockLampParams
+from ._mock_pushbroom import LineRenderer, MockPushbroom, MockPushbroomConfig, MockPushbroomParams
+from ._mock_rail import MockRail, MockRailConfig, MockRailParams
+from ._mock_tof import FrameRenderer, MockTof, MockTofConfig, MockTofParams
 from ._synthetic import FlatLineRenderer, FlatTofRenderer
 
 if TYPE_CHECKING:
@@ -33,21 +36,28 @@ __all__ = [
     "MOCK_DRIVERS",
     "CellFollower",
     "CellGeometry",
+    "FaultConfig",
     "FlatLineRenderer",
     "FlatTofRenderer",
     "FrameRenderer",
     "LineRenderer",
     "MockArm",
     "MockArmConfig",
+    "MockArmParams",
     "MockDevice",
+    "MockParams",
     "MockLamp",
     "MockLampConfig",
+    "MockLampParams",
     "MockPushbroom",
     "MockPushbroomConfig",
+    "MockPushbroomParams",
     "MockRail",
     "MockRailConfig",
+    "MockRailParams",
     "MockTof",
     "MockTofConfig",
+    "MockTofParams",
     "MotionObserver",
     "ScanPose",
     "SimulatedCell",

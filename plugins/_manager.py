@@ -7,6 +7,10 @@ something that is not a list of suitable classes is recorded as broken, with its
 name and the error, and skipped: the other plugins keep working. Two plugins offering the same
 kind and name are a conflict: asking for that name raises `PluginConflictError` naming both.
 
+A class may declare `params_model`, a pydantic model of its parameters (a driver's
+``drivers.<kind>.params``, a detector's or planner's ``cycle.*_params``); the orchestrator
+validates a configuration against it (`clutterscope.orchestrator.config.plugin_problems`).
+
 A class whose optional dependencies may be missing (the built-in `kmeans-ae` without torch)
 is still listed; it may define a classmethod `check_dependencies()` that raises
 `clutterscope.core.MissingDependencyError`, and asking for it then raises
@@ -24,6 +28,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import pluggy
+from pydantic import BaseModel
 
 from clutterscope.core import ClutterscopeError, MissingDependencyError
 
@@ -347,6 +352,11 @@ def _problem_with(kind: PluginKind, item: object) -> str | None:
         device = getattr(item, "kind", None)
         if not isinstance(device, str) or not _NAME.match(device):
             return f"{label}.kind must name a device kind such as 'arm', got {device!r}"
+    # Optional: the model a configuration's parameters for the class are validated against
+    # (`config validate`, the daemon's start); anything else there could not be used.
+    model = getattr(item, "params_model", None)
+    if model is not None and not (inspect.isclass(model) and issubclass(model, BaseModel)):
+        return f"{label}.params_model must be a pydantic model class, got {model!r}"
     return None
 
 

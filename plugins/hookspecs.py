@@ -35,7 +35,12 @@ def clutterscope_planners() -> list[type]:  # type: ignore[empty-body]
 
 @hookspec
 def clutterscope_drivers() -> list[type]:  # type: ignore[empty-body]
-    """Return driver classes: `kind` (lamp, rail, pushbroom, tof, arm) and `name` (the backend)."""
+    """Return driver classes: `kind` (lamp, rail, pushbroom, tof, arm) and `name` (the backend).
+
+    A class may declare `params_model`, a pydantic model of its ``drivers.<kind>.params``:
+    ``config validate`` and the daemon's start check a configuration against it. Without
+    one, the params are checked against the constructor's keyword parameters.
+    """
 
 
 @hookspec

@@ -190,6 +190,11 @@ def test_entry_point_naming_a_missing_attribute_is_reported_and_skipped(plugin_s
             "Empty is not a detector: it has no fit, score()",
             id="no-fit-no-score",
         ),
+        pytest.param(
+            "[type('Odd', (Detector,), {'name': 'odd', 'params_model': dict})]",
+            "Odd.params_model must be a pydantic model class, got <class 'dict'>",
+            id="params-model-not-pydantic",
+        ),
     ],
 )
 def test_hook_that_returns_garbage_is_reported_and_skipped(plugin_site, returns, problem):
