@@ -258,6 +258,7 @@ def _cmd_daemon(args: argparse.Namespace) -> int:
     tune_allocator()
     config = _load_daemon_config(args.config, args.set)
     daemon = Daemon(config)
+    daemon.check_plugins()  # before the banner: a refused configuration is one line
     print(
         f"clutterscope daemon: cell {config.cell!r}, listening on "
         f"{', '.join(config.zenoh.listen) or '(client)'}, runs in {config.run_store.path}",
@@ -286,7 +287,17 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
 
 def _cmd_config_validate(args: argparse.Namespace) -> int:
+    from clutterscope.plugins import load_registry
+
+    from ..common import InputError
+    from ..config import plugin_problems
+
     config = _load_daemon_config(args.file, args.set)
+    # The names and parameters against the plugins installed here: what the daemon's start
+    # and every cycle start refuse, refused now, one line per problem.
+    problems = plugin_problems(config, load_registry())
+    if problems:
+        raise InputError("\n".join(f"{args.file}: {line}" for line in problems))
     if args.json:
         _print_json(config.model_dump(mode="json"))
     else:

@@ -15,6 +15,7 @@ from ._config import (
     zenoh_config,
     zenoh_message,
 )
+from ._plugins import driver_params, params_model, plugin_problems, settings_problems
 from ._settings import (
     CycleSettings,
     SettingsError,
@@ -30,11 +31,15 @@ __all__ = [
     "SimulationConfig",
     "ZenohSettings",
     "default_config",
+    "driver_params",
     "load_config",
     "merged_settings",
+    "params_model",
     "parse_value",
+    "plugin_problems",
     "problem_line",
     "read_zenoh_file",
+    "settings_problems",
     "zenoh_config",
     "zenoh_message",
 ]

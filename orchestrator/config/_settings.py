@@ -159,11 +159,18 @@ def _shown(value: Any) -> str:
     return text if len(text) <= _SHOWN else f"{text[: _SHOWN - 3]}..."
 
 
-def problems(exc: ValidationError) -> list[str]:
-    """One ``place: problem`` line per validation error (a whole-model rule: the problem)."""
+def problems(exc: ValidationError, at: str = "") -> list[str]:
+    """One ``place: problem`` line per validation error (a whole-model rule: the problem).
+
+    Args:
+        exc: The error.
+        at: Where the validated value sits (``drivers.lamp.params``), put before each place.
+    """
     lines = []
     for error in exc.errors(include_url=False):
         place = _location(error["loc"])
+        if at:
+            place = f"{at}{place}" if place.startswith("[") else ".".join(filter(None, (at, place)))
         kind = error["type"]
         if kind == "extra_forbidden":
             problem = "unknown key"
@@ -175,7 +182,7 @@ def problems(exc: ValidationError) -> list[str]:
             if error["loc"] and not secret and not isinstance(error["input"], dict | list):
                 problem += f" (got {_shown(error['input'])})"
         # A whole-model rule (pydantic's empty location) names its keys in its own message.
-        lines.append(f"{place}: {problem}" if error["loc"] else problem)
+        lines.append(f"{place}: {problem}" if place else problem)
     return lines
 
 

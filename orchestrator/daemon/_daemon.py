@@ -19,6 +19,7 @@ as failed), then the nodes, the cell and the bus close in reverse order.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import platform
 import time
@@ -47,11 +48,27 @@ from ..bus import (
     dumps,
     parse_params,
 )
-from ..common import CYCLE_END_EVENTS, BusError, RunStatus, TransitionError, release_free_memory
-from ..config import DRIVER_KINDS, DaemonConfig, SettingsError, merged_settings, zenoh_config
+from ..common import (
+    CYCLE_END_EVENTS,
+    BusError,
+    InputError,
+    RunStatus,
+    TransitionError,
+    release_free_memory,
+)
+from ..config import (
+    DRIVER_KINDS,
+    DaemonConfig,
+    SettingsError,
+    driver_params,
+    merged_settings,
+    plugin_problems,
+    settings_problems,
+    zenoh_config,
+)
 from ..cycle import CellDrivers, CycleContext, CycleRunner, CycleSpec, Interlock, SimulatedTruth
 from ..runs import RunStore, RunStoreError, list_runs
-from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
+from ._simnode import SIM_COMPONENT, BusTruth, mock_faults, serve_truth, simulated_cell
 
 __all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
 
@@ -156,7 +173,12 @@ class Daemon:
         return self.config.run_store.path
 
     async def serve(self, stop: asyncio.Event) -> None:
-        """Run until `stop` is set."""
+        """Run until `stop` is set.
+
+        Raises:
+            InputError: As `check_plugins`, before the bus opens.
+        """
+        self.check_plugins()
         await asyncio.to_thread(_import_stage_modules, self.registry, self.config.cycle)
         async with AsyncExitStack() as stack:
             bus = await stack.enter_async_context(
@@ -204,6 +226,19 @@ class Daemon:
 
     # -- start-up ------------------------------------------------------------------------
 
+    def check_plugins(self) -> None:
+        """Check the configuration's backend, detector and planner against the plugins.
+
+        The remote drivers are their nodes' to check (``driver serve``).
+
+        Raises:
+            InputError: A name that is not installed, or parameters that are not that
+                plugin's; one line per problem, as ``config validate`` refuses the same file.
+        """
+        problems = plugin_problems(self.config, self.registry, remote=False)
+        if problems:
+            raise InputError("\n".join(problems))
+
     def _mark_interrupted_runs(self) -> list[str]:
         """Runs a previous daemon left "running" are closed as interrupted."""
         marked: list[str] = []
@@ -226,8 +261,12 @@ class Daemon:
         embedded = [k for k in DRIVER_KINDS if drivers.entry(k).node == "embedded"]
         mocks = [k for k in embedded if drivers.entry(k).backend == "mock"]
         if mocks:
+            # The fault drills of the configuration (drivers.<kind>.params.faults).
+            faults = mock_faults(self.config, mocks)
             # Building and settling the pile takes seconds: off the loop.
-            cell = await asyncio.to_thread(simulated_cell, self.config.simulation)
+            cell = await asyncio.to_thread(
+                functools.partial(simulated_cell, self.config.simulation, faults=faults)
+            )
             await stack.enter_async_context(cell)
             self.cell = cell
             if cell.clock.time_scale == 0:
@@ -246,6 +285,8 @@ class Daemon:
                 cls = self.registry.driver(kind, entry.backend)
             except PluginError as exc:
                 raise RuntimeError(f"drivers.{kind}: {exc}") from exc
+            # Checked by `serve` already; the backend's own model, should it declare one.
+            driver_params(cls, entry.params, at=f"drivers.{kind}.params")
             plugin_device: Lifecycle = cls(**entry.params)
             await stack.enter_async_context(
                 DriverNode(bus, kind, plugin_device, backend=entry.backend)
@@ -374,14 +415,16 @@ class Daemon:
             # One line: the CLI prints the reply as one error line.
             message = "; ".join(f"settings: {line}" for line in exc.problems)
             raise RpcError("bad_request", message) from None
-        for name, lookup in (
-            (settings.detector, self.registry.detector),
-            (settings.planner, self.registry.planner),
-        ):
-            try:
-                lookup(name)
-            except PluginError as exc:
-                raise RpcError("unknown_plugin", str(exc)) from None
+        # The detector and planner names and their parameters, against the installed plugins:
+        # a bad one is refused here, before the lamp warms and anything moves, rather than
+        # at DETECTING after the scan.
+        problems = settings_problems(settings, self.registry)
+        if problems:
+            names = [p for p in problems if p.startswith(("detector:", "planner:"))]
+            raise RpcError(
+                "unknown_plugin" if names else "bad_request",
+                "; ".join(f"settings: {line}" for line in problems),
+            )
         sim = self.config.simulation
         scenario = None
         if self.cell is not None:

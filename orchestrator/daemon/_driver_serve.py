@@ -32,9 +32,9 @@ from clutterscope.plugins import PluginError, load_registry
 
 from ..bus import Bus, DriverNode, TaskSet
 from ..common import InputError
-from ..config import DaemonConfig, zenoh_config
+from ..config import DaemonConfig, driver_params, zenoh_config
 from ..cycle import SimulatedTruth
-from ._simnode import serve_truth, simulated_cell
+from ._simnode import mock_faults, serve_truth, simulated_cell
 
 __all__ = ["BusFollower", "serve_driver"]
 
@@ -154,7 +154,10 @@ async def serve_driver(
             follower = BusFollower(bus) if kind in ("pushbroom", "tof") else None
             if follower is not None:
                 stack.push_async_callback(follower.aclose)
-            cell = simulated_cell(sim, follow=follower)
+            # The node's fault drill, as the daemon's embedded cell takes it; the params of
+            # another backend (`--backend mock` over it) are not the mock's.
+            faults = mock_faults(config, [kind]) if entry.backend == "mock" else None
+            cell = simulated_cell(sim, follow=follower, faults=faults)
             await stack.enter_async_context(cell)
             device: Lifecycle = getattr(cell, kind)
             await stack.enter_async_context(
@@ -167,6 +170,7 @@ async def serve_driver(
                 cls = load_registry().driver(kind, backend)
             except PluginError as exc:
                 raise InputError(f"drivers.{kind}: {exc}") from None
+            driver_params(cls, entry.params, at=f"drivers.{kind}.params")
             device = cls(**entry.params)
             await stack.enter_async_context(DriverNode(bus, kind, device, backend=backend))
         logger.info("serving %s (%s) for cell %r", kind, backend, node_config.cell)

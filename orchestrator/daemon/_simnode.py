@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import io
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -22,29 +22,63 @@ from pydantic import Field
 from clutterscope.core import CameraIntrinsics
 
 from ..bus import PROTOCOL_VERSION, SIM_COMPONENT, Bus, Params, Request, RpcError, parse_params
+from ..config import driver_params
 from ..cycle import ToFTruth, TruthSource
 
 if TYPE_CHECKING:
-    from clutterscope.drivers.mock import CellFollower, SimulatedCell
+    from clutterscope.drivers.mock import CellFollower, FaultConfig, SimulatedCell
 
-    from ..config import SimulationConfig
+    from ..config import DaemonConfig, SimulationConfig
 
-__all__ = ["SIM_COMPONENT", "BusTruth", "serve_truth", "simulated_cell"]
+__all__ = ["SIM_COMPONENT", "BusTruth", "mock_faults", "serve_truth", "simulated_cell"]
 
 
-def simulated_cell(sim: SimulationConfig, *, follow: CellFollower | None = None) -> SimulatedCell:
-    """The `SimulatedCell` a configuration's ``simulation`` section describes."""
+def simulated_cell(
+    sim: SimulationConfig,
+    *,
+    follow: CellFollower | None = None,
+    faults: dict[str, FaultConfig] | None = None,
+) -> SimulatedCell:
+    """The `SimulatedCell` a configuration's ``simulation`` section describes.
+
+    Args:
+        sim: The ``simulation`` section.
+        follow: Where the rail and arm are, when other processes serve them.
+        faults: Fault knobs per device kind (`mock_faults`).
+    """
     from clutterscope.drivers.mock import SimulatedCell
 
     if sim.lamp_time_constant is None:
-        return SimulatedCell(sim.scenario, sim.seed, time_scale=sim.time_scale, follow=follow)
+        return SimulatedCell(
+            sim.scenario, sim.seed, time_scale=sim.time_scale, follow=follow, faults=faults
+        )
     return SimulatedCell(
         sim.scenario,
         sim.seed,
         time_scale=sim.time_scale,
         follow=follow,
+        faults=faults,
         lamp_time_constant=sim.lamp_time_constant,
     )
+
+
+def mock_faults(config: DaemonConfig, kinds: Iterable[str]) -> dict[str, FaultConfig]:
+    """The fault knobs ``drivers.<kind>.params`` set for the mock drivers of `kinds`.
+
+    Raises:
+        InputError: A kind's params do not validate (one line per problem).
+    """
+    from clutterscope.drivers.mock import MOCK_DRIVERS, MockParams
+
+    models: dict[str, type] = {cls.kind: cls for cls in MOCK_DRIVERS}
+    faults = {}
+    for kind in kinds:
+        params = driver_params(
+            models[kind], config.drivers.entry(kind).params, at=f"drivers.{kind}.params"
+        )
+        if isinstance(params, MockParams):
+            faults[kind] = params.faults
+    return faults
 
 
 class _ToFTruthRequest(Params):

@@ -81,6 +81,69 @@ def test_several_bad_settings_are_one_line(daemon):
     assert "settings: passes: Input should be greater than or equal to 1 (got 0)" in line
 
 
+def test_a_bad_detector_parameter_is_refused_at_start_before_anything_moves(daemon):
+    # It started the cycle and failed at DETECTING, after the lamp warmed and the scan ran.
+    before = cli("drivers", "--json", endpoint=daemon.endpoint)
+    result = cli(
+        "cycle",
+        "start",
+        "--set",
+        "detector=rx",
+        "--set",
+        "detector_params={bogus: 1}",
+        "--set",
+        "planner_params={push_lenght: 0.1}",
+        endpoint=daemon.endpoint,
+    )
+    line = one_line_error(result)
+    assert line.startswith(
+        "start: settings: detector_params.bogus: unknown parameter of detector 'rx' "
+        "(its parameters: chunk_pixels, precision, workers); "
+        "settings: planner_params.push_lenght: unknown parameter of planner 'radial-push'"
+    )
+    assert line.endswith("[bad_request]")
+    unknown = one_line_error(
+        cli("cycle", "start", "--set", "planner=nope", endpoint=daemon.endpoint)
+    )
+    assert unknown.startswith("start: settings: planner: unknown planner 'nope'; available: ")
+    assert unknown.endswith("[unknown_plugin]")
+    status = cli("cycle", "status", "--json", endpoint=daemon.endpoint)
+    assert json.loads(status.stdout)["run_id"] is None  # no run was started
+    after = cli("drivers", "--json", endpoint=daemon.endpoint)
+    lamp = [json.loads(r.stdout)["drivers"]["lamp"]["state"]["on"] for r in (before, after)]
+    assert lamp == [False, False]
+
+
+def test_a_fault_drill_in_the_config_fails_that_device_as_configured(tmp_path):
+    # The mock's fault knobs from drivers.<kind>.params: the lamp's first switch-on fails.
+    config = daemon_config(
+        tmp_path, None, "drivers.lamp.params.faults={fail_on_call: 1, operations: [ensure_on]}"
+    )
+    with DaemonThread(config) as drill:
+        result = cli("cycle", "start", "--wait", "--json", endpoint=drill.endpoint)
+        assert result.returncode == 1, result.stderr
+        summary = json.loads(result.stdout)
+        assert summary["status"] == "failed"
+        assert "ensure_on failed (injected on call 1)" in summary["cause"]
+        record = json.loads((tmp_path / summary["run_id"] / "run.json").read_text())
+        assert record["drivers"]["lamp"]["params"]["faults"]["fail_on_call"] == 1
+        assert record["stages"]["prepare"]["status"] == "failed"
+        assert "scan" not in record["stages"]
+        status = json.loads(cli("cycle", "status", "--json", endpoint=drill.endpoint).stdout)
+        assert status["state"] == "FAULTED"
+
+
+def test_a_daemon_refuses_to_start_on_an_unknown_backend_in_one_line(tmp_path):
+    result = subprocess.run(
+        [*CLI, "daemon", "--set", "drivers.tof.backend=realsense"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    line = one_line_error(result)
+    assert line == "drivers.tof.backend: unknown tof backend 'realsense'; installed: mock"
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

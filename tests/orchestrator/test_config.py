@@ -15,7 +15,14 @@ import zenoh
 
 from clutterscope.orchestrator.cli import main
 from clutterscope.orchestrator.common import InputError
-from clutterscope.orchestrator.config import CycleSettings, SettingsError, merged_settings
+from clutterscope.orchestrator.config import (
+    CycleSettings,
+    SettingsError,
+    driver_params,
+    merged_settings,
+    plugin_problems,
+    settings_problems,
+)
 from clutterscope.orchestrator.config._config import (
     DRIVER_KINDS,
     DaemonConfig,
@@ -27,6 +34,7 @@ from clutterscope.orchestrator.config._config import (
     load_driver_node_config,
     zenoh_config,
 )
+from clutterscope.plugins import PluginRegistry, hookimpl, load_registry
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
@@ -580,3 +588,156 @@ def test_two_peers_from_settings_find_each_other_by_endpoint() -> None:
         subscriber.undeclare()
     finally:
         first.close()
+
+
+# --- against the installed plugins ------------------------------------------------------------
+
+
+class _RequiredParamPlanner:
+    """A planner plugin whose constructor has a required parameter."""
+
+    name = "needs-a-speed"
+
+    def __init__(self, *, speed: float) -> None:
+        self.speed = speed
+
+    def plan(self, scene: Any, scores: Any, targets: Any, cell: Any) -> list[Any]:
+        return []
+
+
+class _AnyParamDetector:
+    """A detector plugin whose constructor takes any keyword."""
+
+    name = "takes-anything"
+
+    def __init__(self, **params: Any) -> None:
+        self.params = params
+
+    def fit(self, scene: Any) -> _AnyParamDetector:
+        return self
+
+    def score(self, scene: Any) -> Any:
+        return None
+
+
+class _Plugin:
+    @staticmethod
+    @hookimpl
+    def clutterscope_planners() -> list[type]:
+        return [_RequiredParamPlanner]
+
+    @staticmethod
+    @hookimpl
+    def clutterscope_detectors() -> list[type]:
+        return [_AnyParamDetector]
+
+
+@pytest.fixture(scope="module")
+def registry() -> PluginRegistry:
+    return load_registry(entry_points=False, extra_plugins=[("test", _Plugin())])
+
+
+def test_the_default_config_and_the_samples_resolve_against_the_plugins(
+    registry: PluginRegistry,
+) -> None:
+    assert plugin_problems(default_config(), registry) == []
+    for sample in (SIM_SAMPLE, MULTIHOST_SAMPLE):
+        assert plugin_problems(load_config(sample), registry) == []
+
+
+def test_unknown_names_and_parameters_are_one_line_each(registry: PluginRegistry) -> None:
+    config = default_config().with_overrides(
+        [
+            "drivers.lamp.backend=lasr",
+            "drivers.rail.params.faults.fail_on_cal=1",
+            "drivers.pushbroom.params.speed=2",
+            "drivers.tof.params.faults={fail_on_call: 1, operations: [captur]}",
+            "drivers.arm.params.faults.hang_on_call=0",
+            "cycle.detector=rx",
+            "cycle.detector_params={bogus: 1, precision: float64}",
+            "cycle.planner=radial-pusher",
+        ]
+    )
+    assert plugin_problems(config, registry) == [
+        "drivers.lamp.backend: unknown lamp backend 'lasr'; installed: mock",
+        "drivers.rail.params.faults.fail_on_cal: unknown key",
+        "drivers.pushbroom.params.speed: unknown key",
+        "drivers.tof.params.faults: operations ['captur'] are not operations of this device; "
+        "it counts ['capture']",
+        "drivers.arm.params.faults.hang_on_call: Input should be greater than 0 (got 0)",
+        "cycle.detector_params.bogus: unknown parameter of detector 'rx' (its parameters: "
+        "chunk_pixels, precision, workers)",
+        "cycle.planner: unknown planner 'radial-pusher'; available: needs-a-speed, radial-push",
+    ]
+
+
+def test_planner_parameters_are_checked_and_required_ones_named(registry: PluginRegistry) -> None:
+    settings = CycleSettings(planner="radial-push", planner_params={"push_lenght": 0.1})
+    (line,) = settings_problems(settings, registry)
+    assert line.startswith("planner_params.push_lenght: unknown parameter of planner 'radial-push'")
+    settings = CycleSettings(planner="needs-a-speed")
+    assert settings_problems(settings, registry) == [
+        "planner_params.speed: missing (required by planner 'needs-a-speed')"
+    ]
+    # A constructor that takes **kwargs accepts any name.
+    settings = CycleSettings(detector="takes-anything", detector_params={"whatever": 1})
+    assert settings_problems(settings, registry) == []
+
+
+def test_remote_drivers_are_left_to_their_nodes_where_the_daemon_checks(
+    registry: PluginRegistry,
+) -> None:
+    config = load_config(MULTIHOST_SAMPLE).with_overrides(["drivers.arm.backend=ur-rtde"])
+    assert plugin_problems(config, registry) == [
+        "drivers.arm.backend: unknown arm backend 'ur-rtde'; installed: mock"
+    ]
+    assert plugin_problems(config, registry, remote=False) == []
+
+
+def test_the_mock_backend_takes_its_fault_knobs_as_params() -> None:
+    from clutterscope.drivers import FaultConfig
+    from clutterscope.drivers.mock import MOCK_DRIVERS, MockArm, MockParams
+
+    assert all(issubclass(cls.params_model, MockParams) for cls in MOCK_DRIVERS)
+    params = driver_params(
+        MockArm,
+        {"faults": {"fail_on_call": 2, "operations": ["move_line"]}},
+        at="drivers.arm.params",
+    )
+    assert isinstance(params, MockParams)
+    assert params.faults == FaultConfig(fail_on_call=2, operations=frozenset({"move_line"}))
+    with pytest.raises(InputError, match=r"^drivers.arm.params.faults.nan_on_call: Input should"):
+        driver_params(MockArm, {"faults": {"nan_on_call": -1}}, at="drivers.arm.params")
+
+
+def test_config_validate_refuses_unknown_plugin_names_and_parameters(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # It said "valid": a bad detector parameter was found at DETECTING, after the scan.
+    data = _sample()
+    data["drivers"]["lamp"]["backend"] = "lasr"
+    data["cycle"]["detector"] = "rx"
+    data["cycle"]["detector_params"] = {"bogus": 1}
+    data["cycle"]["planner"] = "radial-pusher"
+    path = _write(tmp_path, data)
+    assert main(["config", "validate", str(path)]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0].startswith("clutterscope: error: ")
+    lines[0] = lines[0].removeprefix("clutterscope: error: ")
+    assert [line.partition(": ")[2].partition(":")[0] for line in lines] == [
+        "drivers.lamp.backend",
+        "cycle.detector_params.bogus",
+        "cycle.planner",
+    ]
+    assert all(line.startswith(f"{path}: ") for line in lines)
+    assert main(["config", "validate", str(SIM_SAMPLE)]) == 0
+
+
+async def test_a_daemon_refuses_to_start_on_unknown_plugins_before_the_bus_opens() -> None:
+    import asyncio
+
+    from clutterscope.orchestrator.daemon import Daemon
+
+    config = default_config().with_overrides(["drivers.rail.params.faults.fail_on_cal=1"])
+    with pytest.raises(InputError, match=r"^drivers.rail.params.faults.fail_on_cal: unknown key$"):
+        await Daemon(config).serve(asyncio.Event())

@@ -166,6 +166,20 @@ def test_several_bad_settings_are_one_line_naming_each_field(session, daemon):
     )
 
 
+def test_a_start_refuses_plugin_parameters_before_anything_moves(session, daemon):
+    settings = {"detector": "rx", "detector_params": {"bogus": 1}}
+    payload = json.dumps({"settings": settings}).encode()
+    reply = ask(session, f"clutterscope/{CELL}/orchestrator/rpc/start", payload)
+    body = json.loads(reply.err.payload.to_bytes())
+    assert body == {
+        "code": "bad_request",
+        "message": "settings: detector_params.bogus: unknown parameter of detector 'rx' "
+        "(its parameters: chunk_pixels, precision, workers)",
+    }
+    status = ask(session, f"clutterscope/{CELL}/orchestrator/rpc/status", None)
+    assert json.loads(status.ok.payload.to_bytes())["run_id"] is None
+
+
 def test_a_bad_request_names_its_field_in_one_line(session, daemon):
     payload = json.dumps({"position": 0.1, "speed": -1, "timeout": "x" * 10_000}).encode()
     reply = ask(session, f"clutterscope/{CELL}/rail/rpc/move_to", payload)

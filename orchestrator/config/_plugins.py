@@ -1,0 +1,184 @@
+"""A configuration against the installed plugins: backend, detector and planner names and params.
+
+`DaemonConfig` checks a file's shape on its own. Whether ``drivers.lamp.backend`` names an
+installed backend, and whether ``drivers.<kind>.params``, ``cycle.detector_params`` and
+``cycle.planner_params`` are parameters of that backend, detector and planner, needs the
+plugin registry:
+
+- `plugin_problems(config, registry)`: ``config validate`` and the daemon's start-up;
+- `settings_problems(settings, registry)`: every ``cycle start``, on the settings merged for
+  it, so that a bad detector parameter is refused before the lamp warms and anything moves
+  (it used to be found at DETECTING, after the scan);
+- `driver_params(cls, params)`: the validated parameters a driver is built with.
+
+A plugin class may declare its parameters as a pydantic model in a class attribute
+`params_model` (the mock drivers do: their fault knobs); a class without one is checked
+against its constructor's keyword parameters (unknown names, required ones missing), and one
+whose constructor takes ``**kwargs`` accepts any name. Every problem is one
+``place: problem`` line, in the words the file's own problems use.
+
+The registry and the detectors are imported where they are used: the client commands import
+this room for their Zenoh settings and must not load the plugins.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
+from pydantic import BaseModel, ValidationError
+
+from ..common import InputError
+from ._settings import CycleSettings, problems
+
+if TYPE_CHECKING:
+    from clutterscope.plugins import PluginKind, PluginRegistry
+
+    from ._config import DaemonConfig
+
+__all__ = ["driver_params", "params_model", "plugin_problems", "settings_problems"]
+
+
+def params_model(cls: type) -> type[BaseModel] | None:
+    """The pydantic model a plugin class declares for its parameters, if it declares one."""
+    model = getattr(cls, "params_model", None)
+    if isinstance(model, type) and issubclass(model, BaseModel):
+        return model
+    return None
+
+
+def _parameter_problems(cls: type, params: Mapping[str, Any], *, at: str, label: str) -> list[str]:
+    model = params_model(cls)
+    if model is not None:
+        try:
+            model.model_validate(dict(params))
+        except ValidationError as exc:
+            return problems(exc, at)
+        return []
+    # `detector_parameters` reads any class's constructor, not only a detector's.
+    from clutterscope.detectors import detector_parameters
+
+    accepted = detector_parameters(cls)
+    if accepted is None:  # `**kwargs`: the class takes any name
+        return []
+    known = ", ".join(sorted(accepted)) or "none"
+    lines = [
+        f"{at}.{name}: unknown parameter of {label} (its parameters: {known})"
+        for name in sorted(set(params) - set(accepted))
+    ]
+    lines += [
+        f"{at}.{name}: missing (required by {label})"
+        for name, default in accepted.items()
+        if default is inspect.Parameter.empty and name not in params
+    ]
+    return lines
+
+
+def _resolve(
+    registry: PluginRegistry, kind: PluginKind, key: str, *, unavailable_ok: bool
+) -> type | str:
+    """The class `registry` offers for `key`, or the problem with it."""
+    from clutterscope.plugins import PluginError, PluginUnavailableError, UnknownPluginError
+
+    try:
+        return registry.get(kind, key).cls
+    except PluginUnavailableError as exc:
+        if not unavailable_ok:
+            return str(exc)
+        # Installed but missing an optional extra: not a configuration problem (a start that
+        # asks for it is refused naming the extra), and its parameters can still be checked.
+        (entry,) = [e for e in registry.entries(kind) if e.key == key]
+        return entry.cls
+    except UnknownPluginError as exc:
+        if kind != "driver":
+            return str(exc)
+        device, _, name = key.partition("/")
+        names = [
+            k.partition("/")[2] for k in registry.names("driver") if k.startswith(device + "/")
+        ]
+        return f"unknown {device} backend {name!r}; installed: {', '.join(names) or 'none'}"
+    except PluginError as exc:  # a conflict: two distributions claim the name
+        return str(exc)
+
+
+def settings_problems(
+    settings: CycleSettings, registry: PluginRegistry, *, at: str = "", unavailable_ok: bool = False
+) -> list[str]:
+    """Problems of a cycle's detector and planner names and parameters, one line each.
+
+    Args:
+        settings: The cycle's settings.
+        registry: The installed plugins.
+        at: Put before each place (``cycle.`` for the configuration's section).
+        unavailable_ok: Whether a plugin that needs a missing optional extra is acceptable
+            (a file may name it; a start needs it now).
+
+    Returns:
+        ``detector: unknown detector 'nope'; available: ...``,
+        ``detector_params.bogus: unknown parameter of detector 'rx' (its parameters: ...)``;
+        empty when everything resolves.
+    """
+    lines: list[str] = []
+    plugin_kinds: tuple[tuple[PluginKind, str, Mapping[str, Any]], ...] = (
+        ("detector", settings.detector, settings.detector_params),
+        ("planner", settings.planner, settings.planner_params),
+    )
+    for kind, name, params in plugin_kinds:
+        resolved = _resolve(registry, kind, name, unavailable_ok=unavailable_ok)
+        if isinstance(resolved, str):
+            lines.append(f"{at}{kind}: {resolved}")
+            continue
+        label = f"{kind} {name!r}"
+        lines += _parameter_problems(resolved, params, at=f"{at}{kind}_params", label=label)
+    return lines
+
+
+def plugin_problems(
+    config: DaemonConfig, registry: PluginRegistry, *, remote: bool = True
+) -> list[str]:
+    """Problems of a configuration's plugin names and parameters, one line each.
+
+    Args:
+        config: The validated configuration.
+        registry: The installed plugins.
+        remote: Check the ``node: remote`` drivers too (``config validate``); the daemon,
+            which does not build them, leaves them to their nodes (``driver serve``).
+
+    Returns:
+        ``drivers.lamp.backend: unknown lamp backend 'lasr'; installed: mock``,
+        ``drivers.rail.params.faults.fail_on_cal: unknown key``, the cycle section's as
+        `settings_problems` words them under ``cycle.``; empty when everything resolves.
+    """
+    from ._config import DRIVER_KINDS
+
+    lines: list[str] = []
+    for kind in DRIVER_KINDS:
+        entry = config.drivers.entry(kind)
+        if entry.node == "remote" and not remote:
+            continue
+        resolved = _resolve(registry, "driver", f"{kind}/{entry.backend}", unavailable_ok=True)
+        if isinstance(resolved, str):
+            lines.append(f"drivers.{kind}.backend: {resolved}")
+            continue
+        label = f"the {kind} backend {entry.backend!r}"
+        lines += _parameter_problems(
+            resolved, entry.params, at=f"drivers.{kind}.params", label=label
+        )
+    return lines + settings_problems(config.cycle, registry, at="cycle.", unavailable_ok=True)
+
+
+def driver_params(cls: type, params: Mapping[str, Any], *, at: str) -> BaseModel | None:
+    """A driver's parameters validated by its `params_model` (None when it declares none).
+
+    Raises:
+        InputError: The parameters do not validate; one line per problem, placed at `at`
+            (``drivers.arm.params``).
+    """
+    model = params_model(cls)
+    if model is None:
+        return None
+    try:
+        return model.model_validate(dict(params))
+    except ValidationError as exc:
+        raise InputError("\n".join(problems(exc, at))) from None
