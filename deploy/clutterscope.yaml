@@ -22,7 +22,9 @@ zenoh:
 
 # One driver per device kind, all five required. backend: a driver plugin name
 # (`clutterscope plugins`); node: embedded (in the daemon) or remote (its own process,
-# `clutterscope driver serve KIND`, found over Zenoh); params: the backend's arguments.
+# `clutterscope driver serve KIND`, found over Zenoh); params: the backend's arguments,
+# checked by `config validate`. The mock's are its fault knobs, for fault drills, e.g.
+#   arm: {backend: mock, params: {faults: {fail_on_call: 1, operations: [move_line]}}}
 drivers:
   lamp: {backend: mock, node: embedded, params: {}}
   rail: {backend: mock, node: embedded, params: {}}
