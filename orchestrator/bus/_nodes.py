@@ -41,7 +41,7 @@ from clutterscope.drivers import (
 )
 
 from ..config import problem_line
-from ._session import Bus, Request, RpcError, RpcHandler, Served, dumps
+from ._session import Bus, Request, RpcError, RpcHandler, Served, dumps, one_line
 from ._tasks import TaskSet
 from ._wire import encode_frame, encode_line
 
@@ -114,7 +114,7 @@ def describe_error(exc: BaseException) -> dict[str, Any]:
         }
     if isinstance(exc, TimeoutError):
         return {"code": "timeout", "message": str(exc) or "timed out", "error": "TimeoutError"}
-    return {"code": "internal", "message": f"{type(exc).__name__}: {exc}", "error": "internal"}
+    return {"code": "internal", "message": one_line(exc), "error": "internal"}
 
 
 def parse_params(model: type[Params], request: Request) -> Any:

@@ -34,8 +34,10 @@ from typing import Any, Generic, Protocol, Self, TypeVar
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
 from ..common import NoResponder, RemoteError, RequestTimeout
+from ..config import problem_line
 from ._tasks import TaskSet
 
 __all__ = [
@@ -80,6 +82,18 @@ def _jsonable(value: Any) -> Any:
 def dumps(value: Any) -> bytes:
     """JSON bytes of `value`; numpy values become lists and numbers, NaN and inf `null`."""
     return json.dumps(value, default=_jsonable, allow_nan=False, separators=(",", ":")).encode()
+
+
+def one_line(exc: BaseException) -> str:
+    """An unexpected error as the one line an error reply carries, its type first.
+
+    A pydantic `ValidationError` prints as a dump over several lines; it becomes its problems
+    (``field: problem; ...``), and any other message is folded onto one line. The traceback
+    is the log's.
+    """
+    if isinstance(exc, ValidationError):
+        return f"{type(exc).__name__}: {problem_line(exc)}"
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
 class RpcError(Exception):
@@ -375,7 +389,7 @@ class Bus:
                 raise
             except Exception as exc:  # the backstop of a bus handler: reply, log, keep serving
                 logger.exception("%s: handler %r failed", component, verb)
-                reply_error(query, "internal", f"{type(exc).__name__}: {exc}")
+                reply_error(query, "internal", one_line(exc))
             finally:
                 finished()
 

@@ -9,6 +9,7 @@ from collections.abc import AsyncIterator
 import numpy as np
 import pytest
 from buses import free_port, loopback
+from pydantic import BaseModel, Field
 
 from clutterscope.drivers import (
     Arm,
@@ -101,6 +102,33 @@ async def test_malformed_requests_get_error_replies_and_the_queryable_keeps_serv
             await client.query_raw(key, payload, timeout=2.0)
         assert err.value.code == code
     assert await client.request("thing", "echo") == {"ok": True}
+
+
+async def test_a_handler_that_fails_gets_a_one_line_internal_reply(two_buses, caplog):
+    server, client = two_buses
+
+    class Model(BaseModel):
+        count: int = Field(ge=0)
+
+    async def validates(request: Request) -> dict:
+        Model.model_validate({"count": -1})  # a bug's ValidationError: a dump over 3 lines
+        return {}
+
+    async def multiline(request: Request) -> dict:
+        raise RuntimeError("first\nsecond")
+
+    server.serve("thing", {"validates": validates, "multiline": multiline})
+    await asyncio.sleep(0.2)
+    with pytest.raises(RemoteError) as err:
+        await client.request("thing", "validates")
+    assert err.value.code == "internal"
+    assert err.value.args[0] == (
+        "ValidationError: count: Input should be greater than or equal to 0 (got -1)"
+    )
+    with pytest.raises(RemoteError) as err:
+        await client.request("thing", "multiline")
+    assert err.value.args[0] == "RuntimeError: first second"
+    assert "handler 'multiline' failed" in caplog.text  # the traceback is the log's
 
 
 async def test_requests_run_at_once_and_closing_ends_those_in_progress(two_buses):
