@@ -22,7 +22,9 @@ zenoh:
 
 # One driver per device kind, all five required. backend: a driver plugin name
 # (`clutterscope plugins`); node: embedded (in the daemon) or remote (its own process,
-# `clutterscope driver serve KIND`, found over Zenoh); params: the backend's arguments.
+# `clutterscope driver serve KIND`, found over Zenoh); params: the backend's arguments,
+# checked by `config validate`. The mock's are its fault knobs, for fault drills, e.g.
+#   arm: {backend: mock, params: {faults: {fail_on_call: 1, operations: [move_line]}}}
 drivers:
   lamp: {backend: mock, node: embedded, params: {}}
   rail: {backend: mock, node: embedded, params: {}}
@@ -92,5 +94,4 @@ lamp_policy: keep_on              # keep_on | off_on_fault | off_after_cycle
 timeouts:
   request: 2.0                    # one bus request
   stop: 2.0                       # a safe-state action (stop, lamp off)
-  liveliness_grace: 1.0           # a remote driver's token may be missing this long
   stage: 900.0                    # one cycle stage (prepare: plus the lamp warm-up); an overrun faults the cycle

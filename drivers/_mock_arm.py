@@ -15,10 +15,10 @@ import logging
 import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 from pydantic import BaseModel, ConfigDict, Field
 
 from clutterscope.core import HOME_JOINTS
@@ -32,11 +32,11 @@ from ._errors import (
     InterlockTripped,
 )
 from ._faults import FaultConfig
-from ._mock_base import MockDevice
+from ._mock_base import MockDevice, MockParams
 from ._protocol import DEFAULT_TIMEOUT, DeviceKind
 from ._ur3e import POSITION_LIMITS, SPEED_LIMITS, IkStatus, Ur3eKinematics
 
-__all__ = ["HOME_JOINTS", "MockArm", "MockArmConfig", "MotionObserver"]
+__all__ = ["HOME_JOINTS", "MockArm", "MockArmParams", "MockArmConfig", "MotionObserver"]
 
 logger = logging.getLogger(__name__)
 
@@ -112,6 +112,14 @@ class _Trajectory:
         return cls(np.array([time]), q.reshape(1, 6).copy())
 
 
+class MockArmParams(MockParams):
+    """``drivers.arm.params`` of the mock backend: its fault knobs."""
+
+    fault_operations: ClassVar[frozenset[str]] = frozenset(
+        {"move_joints", "move_line", "clear_protective_stop"}
+    )
+
+
 class MockArm(MockDevice):
     """A simulated UR3e in its controller's base frame.
 
@@ -134,6 +142,7 @@ class MockArm(MockDevice):
     """
 
     kind: DeviceKind = "arm"
+    params_model: ClassVar[type[MockParams]] = MockArmParams
 
     def __init__(
         self,
@@ -261,6 +270,8 @@ class MockArm(MockDevice):
         q0 = self.joints
         start = self.kinematics.forward(q0)
         distance = float(np.linalg.norm(target[:3, 3] - start[:3, 3]))
+        import pinocchio as pin  # on first use: the registry lists this class without it
+
         rotation = pin.log3(start[:3, :3].T @ target[:3, :3])
         angle = float(np.linalg.norm(rotation))
         steps = max(
@@ -303,6 +314,8 @@ class MockArm(MockDevice):
         steps: int,
     ) -> FloatArray:
         """Joints (steps + 1, 6) along the straight line, each IK warm-started from the last."""
+        import pinocchio as pin  # on first use: the registry lists this class without it
+
         path = np.empty((steps + 1, 6))
         path[0] = q0
         for k in range(1, steps + 1):

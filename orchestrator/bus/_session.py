@@ -34,8 +34,10 @@ from typing import Any, Generic, Protocol, Self, TypeVar
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
 from ..common import NoResponder, RemoteError, RequestTimeout
+from ..config import problem_line
 from ._tasks import TaskSet
 
 __all__ = [
@@ -80,6 +82,18 @@ def _jsonable(value: Any) -> Any:
 def dumps(value: Any) -> bytes:
     """JSON bytes of `value`; numpy values become lists and numbers, NaN and inf `null`."""
     return json.dumps(value, default=_jsonable, allow_nan=False, separators=(",", ":")).encode()
+
+
+def one_line(exc: BaseException) -> str:
+    """An unexpected error as the one line an error reply carries, its type first.
+
+    A pydantic `ValidationError` prints as a dump over several lines; it becomes its problems
+    (``field: problem; ...``), and any other message is folded onto one line. The traceback
+    is the log's.
+    """
+    if isinstance(exc, ValidationError):
+        return f"{type(exc).__name__}: {problem_line(exc)}"
+    return " ".join(f"{type(exc).__name__}: {exc}".split())
 
 
 class RpcError(Exception):
@@ -375,7 +389,7 @@ class Bus:
                 raise
             except Exception as exc:  # the backstop of a bus handler: reply, log, keep serving
                 logger.exception("%s: handler %r failed", component, verb)
-                reply_error(query, "internal", f"{type(exc).__name__}: {exc}")
+                reply_error(query, "internal", one_line(exc))
             finally:
                 finished()
 
@@ -400,6 +414,11 @@ class Bus:
                     params = json.loads(payload.to_bytes())
                 except (ValueError, UnicodeDecodeError) as exc:
                     reply_error(query, "bad_request", f"the request is not JSON ({exc})")
+                    return
+                except RecursionError:
+                    # JSON nested deeper than the interpreter's recursion limit: uncaught, it
+                    # would end this callback on Zenoh's thread and the caller get no reply.
+                    reply_error(query, "bad_request", "the request is nested too deeply")
                     return
             if not isinstance(params, dict):
                 reply_error(query, "bad_request", "the request must be a JSON object")
@@ -554,7 +573,7 @@ class Bus:
         for _, data, _ in replies:
             try:
                 body = json.loads(data)
-            except ValueError:
+            except (ValueError, RecursionError):  # not an error object we can read
                 body = None
             if isinstance(body, dict) and "code" in body:
                 detail = {k: v for k, v in body.items() if k not in ("code", "message")}

@@ -13,14 +13,17 @@ from ._config import (
     ZenohSettings,
     default_config,
     load_config,
+    parse_value,
     read_zenoh_file,
     zenoh_config,
     zenoh_message,
 )
+from ._plugins import driver_params, params_model, plugin_problems, settings_problems
 from ._settings import (
     CycleSettings,
     SettingsError,
     merged_settings,
+    problem_line,
 )
 
 __all__ = [
@@ -34,9 +37,15 @@ __all__ = [
     "SimulationConfig",
     "ZenohSettings",
     "default_config",
+    "driver_params",
     "load_config",
     "merged_settings",
+    "params_model",
+    "parse_value",
+    "plugin_problems",
+    "problem_line",
     "read_zenoh_file",
+    "settings_problems",
     "zenoh_config",
     "zenoh_message",
 ]

@@ -70,6 +70,7 @@ __all__ = [
     "default_config",
     "load_config",
     "load_driver_node_config",
+    "parse_value",
     "read_zenoh_file",
     "resolve_zenoh_paths",
     "zenoh_config",
@@ -361,11 +362,26 @@ class TimeoutsConfig(_Model):
     """One bus request (a driver rpc, a status query), s."""
     stop: float = Field(default=2.0, gt=0.0)
     """A safe-state action (arm and rail stop, lamp off), s."""
-    liveliness_grace: float = Field(default=1.0, gt=0.0)
-    """How long a remote driver's liveliness token may be missing before it counts as lost, s."""
     stage: float = Field(default=900.0, gt=0.0)
     """One cycle stage (prepare, scan, ..., report), s, not counting time paused; prepare also
     gets the lamp warm-up bound. A stage that overruns it is cancelled and faults the cycle."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_liveliness_grace(cls, data: Any) -> Any:
+        # `liveliness_grace` was validated and never read. It is removed rather than made to
+        # delay the fault: Zenoh withdraws a token only when the session closes or its lease
+        # runs out (a lost packet does not), so the lease already is the grace; and a node
+        # stops its device the moment the orchestrator's token goes, so after a flap the
+        # command in flight has been stopped and the cycle could not go on anyway. A file
+        # that still sets it is told so, rather than "unknown key".
+        if isinstance(data, dict) and "liveliness_grace" in data:
+            raise ValueError(
+                "liveliness_grace is no longer a setting: a lost driver token faults the cycle "
+                "at once; tune Zenoh's lease (transport/link/tx/lease, ms, in the Zenoh JSON5 "
+                "file) for how long a silent link counts as alive, and remove this key"
+            )
+        return data
 
 
 def _default_drivers() -> DriversConfig:
@@ -440,11 +456,8 @@ class DaemonConfig(_Model):
             parts = key.strip().split(".")
             if not sep or not all(parts):
                 raise InputError(f"--set {item!r}: expected key=value, e.g. cycle.pushes=1")
-            try:
-                value = _parse_yaml(text)
-            except yaml.YAMLError as exc:
-                # The key only: the value may be a password.
-                raise InputError(f"--set {key}: not a YAML value: {_yaml_problem(exc)}") from None
+            # The key only in a message: the value may be a password.
+            value = parse_value(text, what=f"--set {key}")
             node: dict[str, Any] = data
             shape: Any = full
             for depth, part in enumerate(parts[:-1]):
@@ -530,16 +543,49 @@ _UniqueKeyLoader.add_constructor(
 )
 
 
+class _TooDeepError(Exception):
+    """YAML nested deeper than the parser's recursion can follow."""
+
+
 def _parse_yaml(text: str) -> Any:
-    return yaml.load(text, Loader=_UniqueKeyLoader)
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)
+    except RecursionError:
+        # PyYAML composes nested nodes recursively: thousands of levels of `[[[...` end in
+        # a RecursionError, which would otherwise escape as a traceback.
+        raise _TooDeepError from None
+
+
+def parse_value(text: str, *, what: str) -> Any:
+    """One ``--set`` value, read as YAML (``1`` a number, ``[a, b]`` a list, ``null`` None).
+
+    Args:
+        text: The text after ``=``.
+        what: Where it came from, for the message (``--set cycle.passes``); never the value,
+            which may be a password.
+
+    Raises:
+        InputError: Not YAML, or nested too deeply; one line.
+    """
+    try:
+        return _parse_yaml(text)
+    except yaml.YAMLError as exc:
+        raise InputError(f"{what}: not a YAML value: {_yaml_problem(exc)}") from None
+    except _TooDeepError:
+        raise InputError(f"{what}: not a YAML value: nested too deeply") from None
 
 
 def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """One line: PyYAML's own text quotes the offending line under a caret."""
     if isinstance(exc, yaml.MarkedYAMLError):
         mark = exc.problem_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
         return f"{where}{exc.problem or exc.context}"
-    return str(exc)
+    if isinstance(exc, yaml.reader.ReaderError):  # a control character, e.g. a NUL byte
+        character = exc.character
+        code = ord(character) if isinstance(character, str) else int(character)
+        return f"character #x{code:04x} at offset {exc.position}: {exc.reason}"
+    return " ".join(str(exc).split())
 
 
 def _validate(model: type[_M], data: Any, source: str, base_dir: Path | None = None) -> _M:
@@ -568,10 +614,17 @@ def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise InputError(f"cannot read the configuration {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"{path}: not a text file (not UTF-8: byte 0x{exc.object[exc.start]:02x} at offset "
+            f"{exc.start}); a configuration is YAML text"
+        ) from None
     try:
         data = _parse_yaml(text)
     except yaml.YAMLError as exc:
         raise InputError(f"{path}: not valid YAML: {_yaml_problem(exc)}") from None
+    except _TooDeepError:
+        raise InputError(f"{path}: not valid YAML: nested too deeply") from None
     if not isinstance(data, dict):
         found = "nothing" if data is None else type(data).__name__
         raise InputError(

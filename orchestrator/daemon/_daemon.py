@@ -19,6 +19,7 @@ as failed), then the nodes, the cell and the bus close in reverse order.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import platform
 import time
@@ -47,8 +48,24 @@ from ..bus import (
     dumps,
     parse_params,
 )
-from ..common import CYCLE_END_EVENTS, BusError, RunStatus, TransitionError, release_free_memory
-from ..config import DRIVER_KINDS, DaemonConfig, SettingsError, merged_settings, zenoh_config
+from ..common import (
+    CYCLE_END_EVENTS,
+    BusError,
+    InputError,
+    RunStatus,
+    TransitionError,
+    release_free_memory,
+)
+from ..config import (
+    DRIVER_KINDS,
+    DaemonConfig,
+    SettingsError,
+    driver_params,
+    merged_settings,
+    plugin_problems,
+    settings_problems,
+    zenoh_config,
+)
 from ..cycle import (
     CellDrivers,
     CycleContext,
@@ -60,7 +77,7 @@ from ..cycle import (
 )
 from ..runs import RunStore, RunStoreError, list_runs
 from ._driver_serve import limited
-from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
+from ._simnode import SIM_COMPONENT, BusTruth, mock_faults, serve_truth, simulated_cell
 
 __all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
 
@@ -167,7 +184,12 @@ class Daemon:
         return self.config.run_store.path
 
     async def serve(self, stop: asyncio.Event) -> None:
-        """Run until `stop` is set."""
+        """Run until `stop` is set.
+
+        Raises:
+            InputError: As `check_plugins`, before the bus opens.
+        """
+        self.check_plugins()
         await asyncio.to_thread(_import_stage_modules, self.registry, self.config.cycle)
         async with AsyncExitStack() as stack:
             bus = await stack.enter_async_context(
@@ -215,6 +237,19 @@ class Daemon:
 
     # -- start-up ------------------------------------------------------------------------
 
+    def check_plugins(self) -> None:
+        """Check the configuration's backend, detector and planner against the plugins.
+
+        The remote drivers are their nodes' to check (``driver serve``).
+
+        Raises:
+            InputError: A name that is not installed, or parameters that are not that
+                plugin's; one line per problem, as ``config validate`` refuses the same file.
+        """
+        problems = plugin_problems(self.config, self.registry, remote=False)
+        if problems:
+            raise InputError("\n".join(problems))
+
     def _mark_interrupted_runs(self) -> list[str]:
         """Runs a previous daemon left "running" are closed as interrupted."""
         marked: list[str] = []
@@ -237,9 +272,13 @@ class Daemon:
         embedded = [k for k in DRIVER_KINDS if drivers.entry(k).node == "embedded"]
         mocks = [k for k in embedded if drivers.entry(k).backend == "mock"]
         if mocks:
+            # The fault drills of the configuration (drivers.<kind>.params.faults).
+            faults = mock_faults(self.config, mocks)
             # Building and settling the pile takes seconds: off the loop.
             cell = await asyncio.to_thread(
-                simulated_cell, self.config.simulation, geometry=self.geometry
+                functools.partial(
+                    simulated_cell, self.config.simulation, faults=faults, geometry=self.geometry
+                )
             )
             await stack.enter_async_context(cell)
             self.cell = cell
@@ -259,6 +298,8 @@ class Daemon:
                 cls = self.registry.driver(kind, entry.backend)
             except PluginError as exc:
                 raise RuntimeError(f"drivers.{kind}: {exc}") from exc
+            # Checked by `serve` already; the backend's own model, should it declare one.
+            driver_params(cls, entry.params, at=f"drivers.{kind}.params")
             plugin_device: Lifecycle = limited(kind, cls(**entry.params), self.config)
             await stack.enter_async_context(
                 DriverNode(bus, kind, plugin_device, backend=entry.backend)
@@ -384,7 +425,8 @@ class Daemon:
             # accepts, a start without settings accepts, and problems read the same.
             settings = merged_settings(self.config.cycle, params.settings)
         except SettingsError as exc:
-            message = "\n".join(f"settings: {line}" for line in exc.problems)
+            # One line: the CLI prints the reply as one error line.
+            message = "; ".join(f"settings: {line}" for line in exc.problems)
             raise RpcError("bad_request", message) from None
         unsafe = preflight(
             settings,
@@ -396,14 +438,16 @@ class Daemon:
         if unsafe:
             # Refused before the lamp is lit or anything moves; the daemon keeps serving.
             raise RpcError("unsafe", "refused by the safety envelope: " + "; ".join(unsafe))
-        for name, lookup in (
-            (settings.detector, self.registry.detector),
-            (settings.planner, self.registry.planner),
-        ):
-            try:
-                lookup(name)
-            except PluginError as exc:
-                raise RpcError("unknown_plugin", str(exc)) from None
+        # The detector and planner names and their parameters, against the installed plugins:
+        # a bad one is refused here, before the lamp warms and anything moves, rather than
+        # at DETECTING after the scan.
+        problems = settings_problems(settings, self.registry)
+        if problems:
+            names = [p for p in problems if p.startswith(("detector:", "planner:"))]
+            raise RpcError(
+                "unknown_plugin" if names else "bad_request",
+                "; ".join(f"settings: {line}" for line in problems),
+            )
         sim = self.config.simulation
         scenario = None
         if self.cell is not None:
