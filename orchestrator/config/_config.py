@@ -57,6 +57,7 @@ __all__ = [
     "DriverKind",
     "DriverNodeConfig",
     "DriversConfig",
+    "NodeIdentity",
     "RunStoreConfig",
     "SafetyConfig",
     "SimulationConfig",
@@ -200,6 +201,29 @@ class ZenohSettings(_Model):
         return value
 
 
+class NodeIdentity(_Model):
+    """The Zenoh usrpwd identity of one remote driver node (``drivers.<kind>.identity``).
+
+    Each node logs in as a user of its own (``driver-arm``, ``driver-rail``, ...), because the
+    router's access control can only tell nodes apart by user name: with one login shared by
+    every node, the rail's process could publish the arm's events, hold the arm's liveliness
+    token and answer the arm's rpc (deploy/README.md, "Access control roles").
+    """
+
+    user: str = Field(min_length=1)
+    """User name in the router's users file, ``driver-<kind>`` in the deployed ACL."""
+    password: SecretStr | None = None
+    """The password, in the file (prefer `password_env`)."""
+    password_env: str | None = Field(default=None, pattern=_ENV_NAME)
+    """Environment variable holding the password, e.g. CLUTTERSCOPE_DRIVER_ARM_PASSWORD."""
+
+    @model_validator(mode="after")
+    def _one_password(self) -> NodeIdentity:
+        if (self.password is None) == (self.password_env is None):
+            raise ValueError(f"user {self.user!r} needs exactly one of password or password_env")
+        return self
+
+
 class DriverEntry(_Model):
     """Which backend drives one device, and where it runs."""
 
@@ -209,6 +233,17 @@ class DriverEntry(_Model):
     """embedded: in the daemon's process; remote: its own process, found over Zenoh."""
     params: dict[str, Any] = Field(default_factory=dict)
     """Keyword arguments of the backend (host names, serial numbers, speeds in SI units)."""
+    identity: NodeIdentity | None = None
+    """A remote node's own Zenoh login, put over `node_zenoh`'s session settings; none for
+    an embedded driver (it is the daemon) or a cell without authentication."""
+
+    @model_validator(mode="after")
+    def _identity_is_a_remote_nodes(self) -> DriverEntry:
+        if self.identity is not None and self.node != "remote":
+            raise ValueError(
+                "identity: only a remote node logs in itself; an embedded driver is the daemon"
+            )
+        return self
 
 
 class DriversConfig(_Model):
@@ -320,7 +355,14 @@ class DaemonConfig(_Model):
         if remote and self.node_zenoh is None:
             raise ValueError(
                 f"remote drivers ({', '.join(remote)}) need node_zenoh: the Zenoh session "
-                "their nodes open (their own user and endpoints)"
+                "their nodes open (their endpoints; each node's user is drivers.<kind>.identity)"
+            )
+        if self.node_zenoh is not None and self.node_zenoh.user is not None:
+            # One login for every node is the hole this closes: the ACL cannot tell the
+            # arm's node from the rail's, so each could act as the other.
+            raise ValueError(
+                "node_zenoh.user: a login shared by every driver node lets each act as any "
+                "other; give each remote driver its own drivers.<kind>.identity"
             )
         return self
 
@@ -383,12 +425,22 @@ class DaemonConfig(_Model):
                 f"drivers.{kind}.node is {entry.node!r}: the daemon runs that driver itself; "
                 "set it to remote to serve it from its own process"
             )
+        session = self.node_zenoh
+        if entry.identity is not None:
+            identity = entry.identity
+            session = session.model_copy(
+                update={
+                    "user": identity.user,
+                    "password": identity.password,
+                    "password_env": identity.password_env,
+                }
+            )
         return DriverNodeConfig.model_validate(
             {
                 "cell": self.cell,
                 "kind": kind,
                 "driver": entry,
-                "zenoh": self.node_zenoh,
+                "zenoh": session,
                 "simulation": self.simulation,
                 "timeouts": self.timeouts,
             }
@@ -405,7 +457,7 @@ class DriverNodeConfig(_Model):
     driver: DriverEntry
     """The kind's entry of `DaemonConfig.drivers`."""
     zenoh: ZenohSettings
-    """The node's Zenoh session (`DaemonConfig.node_zenoh`)."""
+    """The node's Zenoh session: `DaemonConfig.node_zenoh` as this kind's `identity`."""
     simulation: SimulationConfig
     """The simulated cell, for a mock backend (a remote mock simulates a cell of its own)."""
     timeouts: TimeoutsConfig

@@ -29,12 +29,14 @@ from clutterscope.orchestrator.config import ZenohSettings, zenoh_config
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 CELL = "clutterscope/test"
+KINDS = ("lamp", "rail", "pushbroom", "tof", "arm")
 USERS = {
     "daemon": "daemon-pw",
-    "driver": "driver-pw",
+    **{f"driver-{kind}": f"driver-{kind}-pw" for kind in KINDS},
     "operator": "operator-pw",
     "viewer": "viewer-pw",
 }
+NOT_DAEMON = [user for user in USERS if user != "daemon"]
 VERBS = ("start", "pause", "resume", "stop", "abort", "estop", "reset")
 TIMEOUT = 1.0
 """Seconds a test query waits for replies; a denied query comes back empty."""
@@ -114,12 +116,21 @@ def cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Cell]:
             daemon.declare_queryable(f"{CELL}/orchestrator/health", _answer("daemon")),
             daemon.declare_queryable(f"{CELL}/orchestrator/state", _answer("daemon")),
         ]
-        driver = cell.client("driver")
-        cell.declared += [
-            driver.declare_queryable(f"{CELL}/lamp/rpc/**", _answer("lamp")),
-            driver.declare_queryable(f"{CELL}/lamp/state", _answer("lamp")),
-        ]
-        _eventually(lambda: bool(_replies(daemon, f"{CELL}/lamp/rpc/status")), "driver rpc up")
+        cell.declared.append(
+            daemon.liveliness().declare_token(f"{CELL}/orchestrator/alive/orchestrator/1")
+        )
+        # Two nodes, each logged in as itself: the lamp's (sessions[1]) and the arm's
+        # (sessions[2]), the device the refusals below try to impersonate.
+        for kind in ("lamp", "arm"):
+            node = cell.client(f"driver-{kind}")
+            cell.declared += [
+                node.declare_queryable(f"{CELL}/{kind}/rpc/**", _answer(kind)),
+                node.declare_queryable(f"{CELL}/{kind}/state", _answer(kind)),
+                node.liveliness().declare_token(f"{CELL}/{kind}/alive/{kind}/1"),
+            ]
+            _eventually(
+                lambda k=kind: bool(_replies(daemon, f"{CELL}/{k}/rpc/status")), f"{kind} rpc up"
+            )
         yield cell
     finally:
         for session in reversed(cell.sessions):
@@ -148,13 +159,20 @@ def daemon(cell: Cell) -> zenoh.Session:
 
 @pytest.fixture(scope="module")
 def driver(cell: Cell) -> zenoh.Session:
+    """The lamp's node."""
     return cell.sessions[1]
 
 
 @pytest.fixture(scope="module")
+def arm_node(cell: Cell) -> zenoh.Session:
+    """The arm's node, logged in as ``driver-arm``."""
+    return cell.sessions[2]
+
+
+@pytest.fixture(scope="module")
 def other_driver(cell: Cell) -> zenoh.Session:
-    """A second driver session: the fixture's driver answers its own queries locally."""
-    return cell.client("driver")
+    """The rail's node: a driver, but not the one whose keys the tests touch."""
+    return cell.client("driver-rail")
 
 
 # --- the deployed file --------------------------------------------------------------------
@@ -272,7 +290,7 @@ def test_the_health_key_answers_every_user(cell: Cell, user: str) -> None:
 def test_only_the_daemon_answers_the_orchestrators_keys(
     cell: Cell, operator: zenoh.Session, daemon: zenoh.Session
 ) -> None:
-    impostor = cell.client("driver")
+    impostor = cell.client("driver-rail")
     spoof = impostor.declare_queryable(f"{CELL}/orchestrator/rpc/start", _answer("impostor"))
     # A later declaration on the same link that is allowed: once it answers, the router has
     # handled the spoofed one before it.
@@ -328,6 +346,149 @@ def test_driver_publications_reach_viewers_but_not_for_the_orchestrator(
         _eventually(publish, "the viewer hears the lamp's events")
         assert (f"{CELL}/lamp/events", "marker") in received
         assert all(payload != "spoof" for _, payload in received)
+    finally:
+        subscriber.undeclare()
+
+
+# --- one identity per driver node -----------------------------------------------------------
+# Each refusal below is one way the shared `driver` login was abused on a real cell: the rail's
+# node (or any other user but the arm's node) acting as the arm. Each has a positive control
+# on the same link, sent after the forgery, so that an empty result means "denied", not
+# "not arrived yet".
+
+
+def test_the_deployed_acl_has_one_subject_per_driver_node_and_no_shared_login() -> None:
+    acl = json.loads(router_config(DEPLOY / "zenoh-router.json5").get_json("access_control"))
+    subjects = {s["id"]: s.get("usernames") for s in acl["subjects"]}
+    for kind in KINDS:
+        assert subjects[f"node-{kind}"] == [f"driver-{kind}"]
+    assert all("driver" not in (names or []) for names in subjects.values())
+    example = (DEPLOY / "users.txt.example").read_text().split()
+    assert sorted(line.split(":")[0] for line in example) == sorted(USERS)
+
+
+@pytest.mark.parametrize("suffix", ["events", "state", "data/lines"])
+def test_a_node_cannot_publish_another_nodes_state_events_or_data(
+    daemon: zenoh.Session, arm_node: zenoh.Session, other_driver: zenoh.Session, suffix: str
+) -> None:
+    received: list[tuple[str, str]] = []
+    markers = {"rail": threading.Event(), "arm": threading.Event()}
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_string()
+        received.append((str(sample.key_expr), payload))
+        if payload in markers:
+            markers[payload].set()
+
+    subscriber = daemon.declare_subscriber(f"{CELL}/*/{suffix}", on_sample)
+    forged = json.dumps({"event": "arm.move_line.completed", "job": "forged"})
+    try:
+
+        def publish() -> bool:
+            other_driver.put(f"{CELL}/arm/{suffix}", forged)
+            other_driver.put(f"{CELL}/rail/{suffix}", "rail")
+            arm_node.put(f"{CELL}/arm/{suffix}", "arm")
+            return markers["rail"].wait(0.1) and markers["arm"].wait(0.1)
+
+        _eventually(publish, f"the daemon hears the rail's and the arm's {suffix}")
+        assert (f"{CELL}/arm/{suffix}", "arm") in received
+        assert all(payload != forged for _, payload in received)
+    finally:
+        subscriber.undeclare()
+
+
+def _tokens(session: zenoh.Session, key: str) -> list[str]:
+    return [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=TIMEOUT) if r.ok]
+
+
+def test_a_node_cannot_declare_another_nodes_liveliness_token(
+    cell: Cell, daemon: zenoh.Session
+) -> None:
+    impostor = cell.client("driver-rail")
+    forged = impostor.liveliness().declare_token(f"{CELL}/arm/alive/arm/2")
+    marker = impostor.liveliness().declare_token(f"{CELL}/rail/alive/rail/1")
+    try:
+        _eventually(
+            lambda: f"{CELL}/rail/alive/rail/1" in _tokens(daemon, f"{CELL}/*/alive/**"),
+            "the rail's token seen by the daemon",
+        )
+        arm_tokens = _tokens(daemon, f"{CELL}/arm/alive/**")
+        assert arm_tokens == [f"{CELL}/arm/alive/arm/1"]  # the arm node's own, only
+    finally:
+        forged.undeclare()
+        marker.undeclare()
+
+
+@pytest.mark.parametrize("kind", ["rail", "tof"])
+def test_a_node_cannot_serve_a_second_responder_for_another_nodes_rpc(
+    cell: Cell, daemon: zenoh.Session, kind: str
+) -> None:
+    # Only node users may declare queryables at all (operators and viewers none), so the
+    # impostors worth trying are the other nodes.
+    impostor = cell.client(f"driver-{kind}")
+    spoof = impostor.declare_queryable(f"{CELL}/arm/rpc/move_line", _answer("impostor"))
+    # An allowed declaration after the spoof on the same link: once the daemon sees it, the
+    # router has handled the spoof.
+    marker_key = f"{CELL}/{kind}/rpc/marker"
+    marker = impostor.declare_queryable(marker_key, _answer("marker"))
+    try:
+
+        def marker_up() -> bool:
+            replies = _replies(
+                daemon,
+                marker_key,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+            return "marker" in _by(replies)
+
+        _eventually(marker_up, "the marker queryable reaches the daemon")
+        replies = _replies(
+            daemon,
+            f"{CELL}/arm/rpc/move_line",
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        assert _by(replies) == ["arm"]
+    finally:
+        spoof.undeclare()
+        marker.undeclare()
+
+
+@pytest.mark.parametrize("caller", NOT_DAEMON)
+def test_only_the_daemon_may_call_the_arms_rpc(
+    cell: Cell, daemon: zenoh.Session, caller: str
+) -> None:
+    # Every other identity, the arm's own included (from a second session: a session's own
+    # queryable would answer it locally, without the router).
+    session = cell.client(caller)
+    _eventually(lambda: bool(_replies(session, f"{CELL}/orchestrator/health")), "link up")
+    key = f"{CELL}/arm/rpc/move_joints"
+    assert _replies(session, key) == []
+    assert _by(_replies(daemon, key)) == ["arm"]
+
+
+def test_a_node_may_follow_the_cells_state_and_the_daemons_token(
+    cell: Cell, arm_node: zenoh.Session
+) -> None:
+    """What a (mock) node needs besides its own keys: read-only, and still allowed."""
+    follower = cell.client("driver-pushbroom")
+    states: list[str] = []
+    seen = threading.Event()
+
+    def on_state(sample: zenoh.Sample) -> None:
+        states.append(sample.payload.to_string())
+        seen.set()
+
+    subscriber = follower.declare_subscriber(f"{CELL}/arm/state", on_state)
+    try:
+        _eventually(
+            lambda: (arm_node.put(f"{CELL}/arm/state", "{}"), seen.wait(0.1))[1],
+            "the pushbroom's node hears the arm's state",
+        )
+        assert _tokens(follower, f"{CELL}/orchestrator/alive/**") == [
+            f"{CELL}/orchestrator/alive/orchestrator/1"
+        ]
     finally:
         subscriber.undeclare()
 

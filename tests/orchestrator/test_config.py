@@ -78,9 +78,13 @@ def test_multihost_sample_has_remote_drivers_and_credentials_from_the_environmen
     assert config.zenoh.mode == "client"
     assert config.zenoh.user == "daemon" and config.zenoh.password_env
     assert config.zenoh.password is None
-    assert config.node_zenoh is not None and config.node_zenoh.user == "driver"
-    assert config.node_zenoh.password_env and config.node_zenoh.password is None
-    assert all(config.drivers.entry(kind).node == "remote" for kind in DRIVER_KINDS)
+    # No shared driver login: every node has an identity of its own.
+    assert config.node_zenoh is not None and config.node_zenoh.user is None
+    for kind in DRIVER_KINDS:
+        entry = config.drivers.entry(kind)
+        assert entry.node == "remote"
+        assert entry.identity is not None and entry.identity.user == f"driver-{kind}"
+        assert entry.identity.password_env == f"CLUTTERSCOPE_DRIVER_{kind.upper()}_PASSWORD"
     # The relative config_file is resolved against the YAML file's folder.
     assert config.zenoh.config_file == DEPLOY / "zenoh-client.json5"
 
@@ -432,8 +436,64 @@ def test_a_driver_node_takes_its_kind_entry_and_the_node_session() -> None:
     daemon = load_config(MULTIHOST_SAMPLE)
     assert node.kind == "pushbroom" and node.cell == daemon.cell
     assert node.driver == daemon.drivers.pushbroom
-    assert node.zenoh == daemon.node_zenoh and node.zenoh.user == "driver"
+    # The shared session settings, logged in as the kind's own identity.
+    assert daemon.node_zenoh is not None
+    assert node.zenoh.connect == daemon.node_zenoh.connect
+    assert node.zenoh.config_file == daemon.node_zenoh.config_file
+    assert node.zenoh.user == "driver-pushbroom"
+    assert node.zenoh.password_env == "CLUTTERSCOPE_DRIVER_PUSHBROOM_PASSWORD"
     assert node.simulation == daemon.simulation and node.timeouts == daemon.timeouts
+    config = zenoh_config(node.zenoh, environ={"CLUTTERSCOPE_DRIVER_PUSHBROOM_PASSWORD": "pw"})
+    assert _get(config, "transport/auth/usrpwd/user") == "driver-pushbroom"
+    assert _get(config, "transport/auth/usrpwd/password") == "pw"
+
+
+def _multihost() -> dict[str, Any]:
+    data: dict[str, Any] = yaml.safe_load(MULTIHOST_SAMPLE.read_text())
+    return data
+
+
+def test_a_login_shared_by_every_driver_node_is_refused(tmp_path: Path) -> None:
+    data = _multihost()
+    data["node_zenoh"].update(user="driver", password_env="CLUTTERSCOPE_DRIVER_PASSWORD")
+    with pytest.raises(InputError, match=r"node_zenoh.user: a login shared by every driver"):
+        load_config(_write(tmp_path, data))
+
+
+@pytest.mark.parametrize(
+    ("identity", "problem"),
+    [
+        ({"user": "driver-arm"}, "needs exactly one of password or password_env"),
+        (
+            {"user": "driver-arm", "password": "x", "password_env": "ARM_PW"},
+            "needs exactly one of password or password_env",
+        ),
+        ({"user": "", "password_env": "ARM_PW"}, "drivers.arm.identity.user"),
+        ({"user": "driver-arm", "password_env": "ARM_PW", "role": "x"}, "unknown key"),
+    ],
+)
+def test_a_bad_node_identity_is_refused(
+    tmp_path: Path, identity: dict[str, Any], problem: str
+) -> None:
+    data = _multihost()
+    data["drivers"]["arm"]["identity"] = identity
+    with pytest.raises(InputError, match=problem):
+        load_config(_write(tmp_path, data))
+
+
+def test_an_embedded_driver_has_no_identity_of_its_own(tmp_path: Path) -> None:
+    data = _sample()
+    data["drivers"]["arm"]["identity"] = {"user": "driver-arm", "password_env": "ARM_PW"}
+    with pytest.raises(InputError, match="only a remote node logs in itself"):
+        load_config(_write(tmp_path, data))
+
+
+def test_a_remote_node_without_identity_opens_the_shared_session_unauthenticated() -> None:
+    # A loopback test cell without a router (tests/orchestrator/test_split_cell.py).
+    data = _multihost()
+    del data["drivers"]["rail"]["identity"]
+    node = DaemonConfig.model_validate(data).driver_node("rail")
+    assert node.zenoh.user is None and node.zenoh.password_env is None
 
 
 def test_a_driver_node_refuses_an_embedded_driver_and_an_unknown_kind() -> None:
