@@ -9,11 +9,14 @@
 # Cell name: every bus key starts clutterscope/<cell>/ (lower-case letters, digits, - and _).
 cell: sim-cell
 
-# The daemon's Zenoh session: a peer on loopback, nothing discovered by multicast. A CLI on
-# this host connects to tcp/127.0.0.1:7447.
+# The daemon's Zenoh session: a peer on a Unix socket, nothing discovered by multicast. No
+# router checks logins here, so the socket's folder is the lock: the daemon makes
+# ~/.clutterscope private (0700) and refuses to start if another user could enter or write
+# it. The CLI connects to this socket by default; only this user can (deploy/README.md,
+# "One host"). A tcp listener here would let every local process command the arm.
 zenoh:
   mode: peer                      # peer | client | router
-  listen: ["tcp/127.0.0.1:7447"]
+  listen: ["unixsock-stream/~/.clutterscope/zenoh.sock"]   # ~: the daemon user's home
   connect: []
   multicast_scouting: false
   config_file: null               # a Zenoh JSON5 file merged first (TLS, limits)

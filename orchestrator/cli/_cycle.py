@@ -14,8 +14,10 @@ import asyncio
 import json
 import logging
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import time
 import webbrowser
 from collections.abc import Awaitable, Callable, Coroutine
@@ -31,7 +33,10 @@ logger = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
-_DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# The single-host daemon's socket (config.DEFAULT_SOCKET_ENDPOINT, not imported here so that
+# the client's commands load no configuration code): a CLI run by the daemon's user reaches it,
+# no other user can (deploy/README.md, "One host").
+_DEFAULT_ENDPOINT = "unixsock-stream/~/.clutterscope/zenoh.sock"
 
 
 def add_commands(commands: Any) -> None:
@@ -206,9 +211,16 @@ def _print_json(document: Any) -> None:
 
 
 def _load_daemon_config(path: Path | None, overrides: list[str]) -> Any:
-    from ..config import default_config, load_config
+    from ..config import DEFAULT_SOCKET_ENDPOINT, ZenohSettings, default_config, load_config
 
-    config = load_config(path) if path is not None else default_config()
+    if path is not None:
+        config = load_config(path)
+    else:
+        # Without a file: the embedded simulated cell behind the socket the CLI connects to
+        # by default, which only this user may reach (no loopback port open to every user).
+        config = default_config().model_copy(
+            update={"zenoh": ZenohSettings(listen=[DEFAULT_SOCKET_ENDPOINT])}
+        )
     return config.with_overrides(overrides)
 
 
@@ -521,9 +533,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from ..daemon import serving_daemon
 
     tune_allocator()
-    port = _free_port()
+    # The demo's daemon and its client meet on a socket in a fresh private folder (mkdtemp
+    # makes it 0700), so no other process can command the cell during the demo.
+    folder = tempfile.mkdtemp(prefix="clutterscope-demo-")
+    endpoint = f"unixsock-stream/{folder}/zenoh.sock"
     config = default_config().with_overrides([f"run_store.path={args.out}"])
-    config = config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
+    config = config.model_copy(update={"zenoh": ZenohSettings(listen=[endpoint])})
     params: dict[str, Any] = {
         "scenario": args.scenario,
         "seed": args.seed,
@@ -532,11 +547,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     show = not args.json and sys.stderr.isatty()
 
     async def main() -> dict[str, Any]:
-        async with serving_daemon(config):
-            client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
-            client = DaemonClient(zenoh_config(client_settings), config.cell, timeout=30.0)
-            async with client:
-                return await _start_and_follow(client, params, wait=True, show=show)
+        try:
+            async with serving_daemon(config):
+                client_settings = ZenohSettings(listen=[], connect=[endpoint])
+                client = DaemonClient(zenoh_config(client_settings), config.cell, timeout=30.0)
+                async with client:
+                    return await _start_and_follow(client, params, wait=True, show=show)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
 
     if show:
         print(
@@ -550,14 +568,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     else:
         _print_summary(summary)
     return 0 if summary["status"] == RunStatus.SUCCEEDED else 1
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # --- evaluate --scenarios -------------------------------------------------------------------

@@ -19,8 +19,10 @@ from ._settings import (
     SettingsError,
     merged_settings,
 )
+from ._unixsock import DEFAULT_SOCKET_ENDPOINT, unguarded_listeners
 
 __all__ = [
+    "DEFAULT_SOCKET_ENDPOINT",
     "CycleSettings",
     "DRIVER_KINDS",
     "DaemonConfig",
@@ -31,6 +33,7 @@ __all__ = [
     "load_config",
     "merged_settings",
     "read_zenoh_file",
+    "unguarded_listeners",
     "zenoh_config",
     "zenoh_message",
 ]

@@ -47,6 +47,7 @@ from pydantic import (
 from ..common import InputError
 from ._settings import PLUGIN_NAME, CycleSettings, problems
 from ._settings import StrictModel as _Model
+from ._unixsock import expand_endpoint, secure_socket_dirs
 
 __all__ = [
     "DRIVER_KINDS",
@@ -618,7 +619,8 @@ def zenoh_config(
 
     `config_file` is read first (relative paths inside it resolved against its folder); then
     mode, listen and connect endpoints, multicast scouting and the usrpwd credentials are
-    inserted over it.
+    inserted over it. A ``~`` at the start of a unixsock endpoint's path is the user's home,
+    and the folder of every unixsock listen endpoint is made private (`secure_socket_dirs`).
 
     Args:
         settings: The session's settings.
@@ -628,16 +630,19 @@ def zenoh_config(
         A config ready for `zenoh.open`.
 
     Raises:
-        InputError: The config file is missing or invalid, the password variable is unset, or
-            Zenoh rejects a value.
+        InputError: The config file is missing or invalid, the password variable is unset,
+            a socket folder is not private, or Zenoh rejects a value.
     """
     config = (
         zenoh.Config() if settings.config_file is None else read_zenoh_file(settings.config_file)
     )
+    listen = [expand_endpoint(e) for e in settings.listen]
+    # The session creates its sockets when it opens: their folder must be private first.
+    secure_socket_dirs(listen)
     values: list[tuple[str, Any]] = [
         ("mode", settings.mode),
-        ("listen/endpoints", settings.listen),
-        ("connect/endpoints", settings.connect),
+        ("listen/endpoints", listen),
+        ("connect/endpoints", [expand_endpoint(e) for e in settings.connect]),
         ("scouting/multicast/enabled", settings.multicast_scouting),
     ]
     if settings.user is not None:

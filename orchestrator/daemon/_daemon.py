@@ -19,6 +19,7 @@ as failed), then the nodes, the cell and the bus close in reverse order.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import platform
 import time
@@ -48,7 +49,14 @@ from ..bus import (
     parse_params,
 )
 from ..common import CYCLE_END_EVENTS, BusError, RunStatus, TransitionError, release_free_memory
-from ..config import DRIVER_KINDS, DaemonConfig, SettingsError, merged_settings, zenoh_config
+from ..config import (
+    DRIVER_KINDS,
+    DaemonConfig,
+    SettingsError,
+    merged_settings,
+    unguarded_listeners,
+    zenoh_config,
+)
 from ..cycle import CellDrivers, CycleContext, CycleRunner, CycleSpec, Interlock, SimulatedTruth
 from ..runs import RunStore, RunStoreError, list_runs
 from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
@@ -56,6 +64,24 @@ from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
 __all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
 
 logger = logging.getLogger(__name__)
+
+
+def _warn_if_unguarded(config: DaemonConfig, session: Any) -> None:
+    """Say so when any process that reaches the daemon's endpoints may command the cell.
+
+    Without a users file the session checks no logins, so a network listener (even on
+    loopback) lets every local process call the embedded drivers' rpc; a unixsock listener
+    is guarded by its folder's permissions (deploy/README.md, "One host").
+    """
+    users_file = json.loads(session.get_json("transport/auth/usrpwd/dictionary_file"))
+    unguarded = unguarded_listeners(config.zenoh.listen, checks_logins=bool(users_file))
+    if unguarded:
+        logger.warning(
+            "the daemon listens on %s without checking logins: any process that reaches it "
+            "may command the cell; listen on unixsock-stream/<path> in a private folder, or "
+            "connect to the cell's router as a client",
+            ", ".join(unguarded),
+        )
 
 
 _STATE_HEARTBEAT = 1.0
@@ -159,9 +185,9 @@ class Daemon:
         """Run until `stop` is set."""
         await asyncio.to_thread(_import_stage_modules, self.registry, self.config.cycle)
         async with AsyncExitStack() as stack:
-            bus = await stack.enter_async_context(
-                Bus(zenoh_config(self.config.zenoh), self.config.cell)
-            )
+            session_config = zenoh_config(self.config.zenoh)
+            _warn_if_unguarded(self.config, session_config)
+            bus = await stack.enter_async_context(Bus(session_config, self.config.cell))
             self.bus = bus
             self._events = bus.publisher(bus.key(ORCHESTRATOR, "events"), reliable=True)
             self._state_pub = bus.publisher(bus.key(ORCHESTRATOR, "state"))

@@ -210,69 +210,74 @@ async def evaluate_scenarios(
     """
     if repeats < 1:
         raise InputError("--repeats must be at least 1")
-    import socket
+    import shutil
+    import tempfile
     import time
 
     from ..bus import DaemonClient
     from ..config import ZenohSettings, default_config, zenoh_config
     from ._daemon import serving_daemon
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    config = default_config().with_overrides([f"run_store.path={runs}"])
-    config = config.model_copy(update={"zenoh": ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"])})
+    # Daemon and client meet on a socket in a fresh 0700 folder: no other process can
+    # command the cell while it evaluates (a loopback port is open to every local user).
     if ablation and settings.get("detector", "kmeans-ae") != "kmeans-ae":
         raise InputError("--ablation compares kmeans-ae with and without its first stage")
+    folder = tempfile.mkdtemp(prefix="clutterscope-eval-")
+    endpoint = f"unixsock-stream/{folder}/zenoh.sock"
+    config = default_config().with_overrides([f"run_store.path={runs}"])
+    config = config.model_copy(update={"zenoh": ZenohSettings(listen=[endpoint])})
     outcomes: list[CycleOutcome] = []
-    async with serving_daemon(config):
-        client_settings = ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"])
-        async with DaemonClient(zenoh_config(client_settings), config.cell, timeout=60.0) as client:
-            for scenario, seed, repeat in itertools.product(scenarios, seeds, range(repeats)):
-                events = client.events()
-                await asyncio.sleep(0.1)
-                started = time.perf_counter()
-                reply = await client.call(
-                    "start", {"scenario": scenario, "seed": seed, "settings": settings}
-                )
-
-                def forward(event: dict[str, Any], s: str = scenario, k: int = seed) -> None:
-                    on_event(s, k, event)
-
-                await client.follow_cycle(reply["run_id"], events, forward)
-                events.close()
-                seconds = time.perf_counter() - started
-                record = (await client.call("run", {"run_id": reply["run_id"]}))["record"]
-                results = record.get("results", {})
-                roc = pr = None
-                if ablation:
-                    on_event(scenario, seed, {"event": "evaluate.ablation.started"})
-                    roc, pr = await asyncio.to_thread(
-                        _ablation, record, Path(reply["path"]), "kmeans-ae"
+    try:
+        async with serving_daemon(config):
+            client_config = zenoh_config(ZenohSettings(listen=[], connect=[endpoint]))
+            async with DaemonClient(client_config, config.cell, timeout=60.0) as client:
+                for scenario, seed, repeat in itertools.product(scenarios, seeds, range(repeats)):
+                    events = client.events()
+                    await asyncio.sleep(0.1)
+                    started = time.perf_counter()
+                    reply = await client.call(
+                        "start", {"scenario": scenario, "seed": seed, "settings": settings}
                     )
-                outcomes.append(
-                    CycleOutcome(
-                        scenario=scenario,
-                        seed=seed,
-                        status=str(record.get("status")),
-                        cause=record.get("cause"),
-                        auc_roc=results.get("auc_roc"),
-                        auc_pr=results.get("auc_pr"),
-                        exposed_before_px=results.get("exposed_before_px"),
-                        exposed_after_px=results.get("exposed_after_px"),
-                        exposure_change_pct=results.get("exposure_change_pct"),
-                        pushes_executed=results.get("pushes_executed"),
-                        seconds=seconds,
-                        run_path=str(reply["path"]),
-                        ablation_auc_roc=roc,
-                        ablation_auc_pr=pr,
-                        repeat=repeat,
+
+                    def forward(event: dict[str, Any], s: str = scenario, k: int = seed) -> None:
+                        on_event(s, k, event)
+
+                    await client.follow_cycle(reply["run_id"], events, forward)
+                    events.close()
+                    seconds = time.perf_counter() - started
+                    record = (await client.call("run", {"run_id": reply["run_id"]}))["record"]
+                    results = record.get("results", {})
+                    roc = pr = None
+                    if ablation:
+                        on_event(scenario, seed, {"event": "evaluate.ablation.started"})
+                        roc, pr = await asyncio.to_thread(
+                            _ablation, record, Path(reply["path"]), "kmeans-ae"
+                        )
+                    outcomes.append(
+                        CycleOutcome(
+                            scenario=scenario,
+                            seed=seed,
+                            status=str(record.get("status")),
+                            cause=record.get("cause"),
+                            auc_roc=results.get("auc_roc"),
+                            auc_pr=results.get("auc_pr"),
+                            exposed_before_px=results.get("exposed_before_px"),
+                            exposed_after_px=results.get("exposed_after_px"),
+                            exposure_change_pct=results.get("exposure_change_pct"),
+                            pushes_executed=results.get("pushes_executed"),
+                            seconds=seconds,
+                            run_path=str(reply["path"]),
+                            ablation_auc_roc=roc,
+                            ablation_auc_pr=pr,
+                            repeat=repeat,
+                        )
                     )
-                )
-                status = await client.call("status")
-                if status.get("state") == "FAULTED":
-                    # A failed cycle holds the daemon in FAULTED until `reset`; it is
-                    # reported as failed, and the evaluation goes on with the next one.
-                    # An estop is the operator's to clear, so ESTOPPED ends the run.
-                    await client.call("reset")
+                    status = await client.call("status")
+                    if status.get("state") == "FAULTED":
+                        # A failed cycle holds the daemon in FAULTED until `reset`; it is
+                        # reported as failed, and the evaluation goes on with the next one.
+                        # An estop is the operator's to clear, so ESTOPPED ends the run.
+                        await client.call("reset")
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
     return outcomes

@@ -15,7 +15,12 @@ import zenoh
 
 from clutterscope.orchestrator.cli import main
 from clutterscope.orchestrator.common import InputError
-from clutterscope.orchestrator.config import CycleSettings, SettingsError, merged_settings
+from clutterscope.orchestrator.config import (
+    DEFAULT_SOCKET_ENDPOINT,
+    CycleSettings,
+    SettingsError,
+    merged_settings,
+)
 from clutterscope.orchestrator.config._config import (
     DRIVER_KINDS,
     DaemonConfig,
@@ -69,7 +74,7 @@ def test_simulated_cell_sample_is_all_mock_and_embedded_on_loopback() -> None:
     for kind in DRIVER_KINDS:
         entry = config.drivers.entry(kind)
         assert (entry.backend, entry.node) == ("mock", "embedded")
-    assert config.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    assert config.zenoh.listen == [DEFAULT_SOCKET_ENDPOINT]
     assert not config.zenoh.multicast_scouting
 
 
