@@ -381,20 +381,27 @@ def test_a_node_cannot_publish_another_nodes_state_events_or_data(
             markers[payload].set()
 
     subscriber = daemon.declare_subscriber(f"{CELL}/*/{suffix}", on_sample)
+    # Declared publishers, as the nodes' code uses: a publisher sends only where the router
+    # has told it a subscriber is, so this also checks that the router does tell the node.
+    forger = other_driver.declare_publisher(f"{CELL}/arm/{suffix}")
+    rail_marker = other_driver.declare_publisher(f"{CELL}/rail/{suffix}")
+    arm_publisher = arm_node.declare_publisher(f"{CELL}/arm/{suffix}")
     forged = json.dumps({"event": "arm.move_line.completed", "job": "forged"})
     try:
 
         def publish() -> bool:
+            forger.put(forged)
             other_driver.put(f"{CELL}/arm/{suffix}", forged)
-            other_driver.put(f"{CELL}/rail/{suffix}", "rail")
-            arm_node.put(f"{CELL}/arm/{suffix}", "arm")
+            rail_marker.put("rail")
+            arm_publisher.put("arm")
             return markers["rail"].wait(0.1) and markers["arm"].wait(0.1)
 
         _eventually(publish, f"the daemon hears the rail's and the arm's {suffix}")
         assert (f"{CELL}/arm/{suffix}", "arm") in received
         assert all(payload != forged for _, payload in received)
     finally:
-        subscriber.undeclare()
+        for declared in (forger, rail_marker, arm_publisher, subscriber):
+            declared.undeclare()
 
 
 def _tokens(session: zenoh.Session, key: str) -> list[str]:
@@ -491,6 +498,43 @@ def test_a_node_may_follow_the_cells_state_and_the_daemons_token(
         ]
     finally:
         subscriber.undeclare()
+
+
+@pytest.mark.slow
+async def test_a_real_node_and_proxy_work_behind_the_acl_with_their_own_identities(
+    cell: Cell,
+) -> None:
+    """The rules are not too tight for the code: the rail's real node as `driver-rail`,
+    its proxy on the daemon's bus, and the node's watchdog that stops the rail when the
+    daemon's token goes (it needs the `nodes-follow` rules)."""
+    from clutterscope.drivers.mock import SimulatedCell
+    from clutterscope.orchestrator.bus import PROXIES, Bus, DriverNode
+
+    async with SimulatedCell("lemons-bags", seed=0, time_scale=5.0) as sim:
+        node_bus = Bus(zenoh_config(cell.settings("driver-rail")), "test")
+        async with node_bus, DriverNode(node_bus, "rail", sim.rail, backend="mock", enter=False):
+            async with Bus(zenoh_config(cell.settings("daemon")), "test") as daemon_bus:
+                daemon_bus.declare_token(
+                    daemon_bus.key("orchestrator", "alive", "orchestrator", "test")
+                )
+                async with PROXIES["rail"](daemon_bus, connect_timeout=10.0) as rail:
+                    assert rail.alive
+                    await rail.home()
+                    assert rail.homed
+                # A slow move (30 s simulated), answered at once with a job; the daemon goes.
+                accepted = await daemon_bus.request(
+                    "rail", "move_to", {"position": 0.3, "speed": 0.01}
+                )
+                assert accepted["accepted"]
+                deadline = time.monotonic() + 5.0
+                while not sim.rail.moving:
+                    assert time.monotonic() < deadline, "the rail never started"
+                    await asyncio.sleep(0.02)
+            deadline = time.monotonic() + 5.0
+            while sim.rail.moving:
+                assert time.monotonic() < deadline, "the node never stopped the rail"
+                await asyncio.sleep(0.02)
+            assert sim.rail.position < 0.3
 
 
 # --- TLS ----------------------------------------------------------------------------------
