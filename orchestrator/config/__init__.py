@@ -25,8 +25,10 @@ from ._settings import (
     merged_settings,
     problem_line,
 )
+from ._unixsock import DEFAULT_SOCKET_ENDPOINT, unguarded_listeners
 
 __all__ = [
+    "DEFAULT_SOCKET_ENDPOINT",
     "CycleSettings",
     "DRIVER_KINDS",
     "DaemonConfig",
@@ -46,6 +48,7 @@ __all__ = [
     "problem_line",
     "read_zenoh_file",
     "settings_problems",
+    "unguarded_listeners",
     "zenoh_config",
     "zenoh_message",
 ]

@@ -50,6 +50,7 @@ from clutterscope.core import CellGeometry
 from ..common import InputError
 from ._settings import PLUGIN_NAME, CycleSettings, problems
 from ._settings import StrictModel as _Model
+from ._unixsock import expand_endpoint, secure_socket_dirs
 
 __all__ = [
     "DRIVER_KINDS",
@@ -62,6 +63,7 @@ __all__ = [
     "DriversConfig",
     "GeometryConfig",
     "KeepOutBox",
+    "NodeIdentity",
     "RunStoreConfig",
     "SafetyConfig",
     "SimulationConfig",
@@ -206,6 +208,29 @@ class ZenohSettings(_Model):
         return value
 
 
+class NodeIdentity(_Model):
+    """The Zenoh usrpwd identity of one remote driver node (``drivers.<kind>.identity``).
+
+    Each node logs in as a user of its own (``driver-arm``, ``driver-rail``, ...), because the
+    router's access control can only tell nodes apart by user name: with one login shared by
+    every node, the rail's process could publish the arm's events, hold the arm's liveliness
+    token and answer the arm's rpc (deploy/README.md, "Access control roles").
+    """
+
+    user: str = Field(min_length=1)
+    """User name in the router's users file, ``driver-<kind>`` in the deployed ACL."""
+    password: SecretStr | None = None
+    """The password, in the file (prefer `password_env`)."""
+    password_env: str | None = Field(default=None, pattern=_ENV_NAME)
+    """Environment variable holding the password, e.g. CLUTTERSCOPE_DRIVER_ARM_PASSWORD."""
+
+    @model_validator(mode="after")
+    def _one_password(self) -> NodeIdentity:
+        if (self.password is None) == (self.password_env is None):
+            raise ValueError(f"user {self.user!r} needs exactly one of password or password_env")
+        return self
+
+
 class DriverEntry(_Model):
     """Which backend drives one device, and where it runs."""
 
@@ -215,6 +240,17 @@ class DriverEntry(_Model):
     """embedded: in the daemon's process; remote: its own process, found over Zenoh."""
     params: dict[str, Any] = Field(default_factory=dict)
     """Keyword arguments of the backend (host names, serial numbers, speeds in SI units)."""
+    identity: NodeIdentity | None = None
+    """A remote node's own Zenoh login, put over `node_zenoh`'s session settings; none for
+    an embedded driver (it is the daemon) or a cell without authentication."""
+
+    @model_validator(mode="after")
+    def _identity_is_a_remote_nodes(self) -> DriverEntry:
+        if self.identity is not None and self.node != "remote":
+            raise ValueError(
+                "identity: only a remote node logs in itself; an embedded driver is the daemon"
+            )
+        return self
 
 
 class DriversConfig(_Model):
@@ -424,7 +460,14 @@ class DaemonConfig(_Model):
         if remote and self.node_zenoh is None:
             raise ValueError(
                 f"remote drivers ({', '.join(remote)}) need node_zenoh: the Zenoh session "
-                "their nodes open (their own user and endpoints)"
+                "their nodes open (their endpoints; each node's user is drivers.<kind>.identity)"
+            )
+        if self.node_zenoh is not None and self.node_zenoh.user is not None:
+            # One login for every node is the hole this closes: the ACL cannot tell the
+            # arm's node from the rail's, so each could act as the other.
+            raise ValueError(
+                "node_zenoh.user: a login shared by every driver node lets each act as any "
+                "other; give each remote driver its own drivers.<kind>.identity"
             )
         return self
 
@@ -484,12 +527,22 @@ class DaemonConfig(_Model):
                 f"drivers.{kind}.node is {entry.node!r}: the daemon runs that driver itself; "
                 "set it to remote to serve it from its own process"
             )
+        session = self.node_zenoh
+        if entry.identity is not None:
+            identity = entry.identity
+            session = session.model_copy(
+                update={
+                    "user": identity.user,
+                    "password": identity.password,
+                    "password_env": identity.password_env,
+                }
+            )
         return DriverNodeConfig.model_validate(
             {
                 "cell": self.cell,
                 "kind": kind,
                 "driver": entry,
-                "zenoh": self.node_zenoh,
+                "zenoh": session,
                 "simulation": self.simulation,
                 "timeouts": self.timeouts,
             }
@@ -506,7 +559,7 @@ class DriverNodeConfig(_Model):
     driver: DriverEntry
     """The kind's entry of `DaemonConfig.drivers`."""
     zenoh: ZenohSettings
-    """The node's Zenoh session (`DaemonConfig.node_zenoh`)."""
+    """The node's Zenoh session: `DaemonConfig.node_zenoh` as this kind's `identity`."""
     simulation: SimulationConfig
     """The simulated cell, for a mock backend (a remote mock simulates a cell of its own)."""
     timeouts: TimeoutsConfig
@@ -707,7 +760,8 @@ def zenoh_config(
 
     `config_file` is read first (relative paths inside it resolved against its folder); then
     mode, listen and connect endpoints, multicast scouting and the usrpwd credentials are
-    inserted over it.
+    inserted over it. A ``~`` at the start of a unixsock endpoint's path is the user's home,
+    and the folder of every unixsock listen endpoint is made private (`secure_socket_dirs`).
 
     Args:
         settings: The session's settings.
@@ -717,16 +771,19 @@ def zenoh_config(
         A config ready for `zenoh.open`.
 
     Raises:
-        InputError: The config file is missing or invalid, the password variable is unset, or
-            Zenoh rejects a value.
+        InputError: The config file is missing or invalid, the password variable is unset,
+            a socket folder is not private, or Zenoh rejects a value.
     """
     config = (
         zenoh.Config() if settings.config_file is None else read_zenoh_file(settings.config_file)
     )
+    listen = [expand_endpoint(e) for e in settings.listen]
+    # The session creates its sockets when it opens: their folder must be private first.
+    secure_socket_dirs(listen)
     values: list[tuple[str, Any]] = [
         ("mode", settings.mode),
-        ("listen/endpoints", settings.listen),
-        ("connect/endpoints", settings.connect),
+        ("listen/endpoints", listen),
+        ("connect/endpoints", [expand_endpoint(e) for e in settings.connect]),
         ("scouting/multicast/enabled", settings.multicast_scouting),
     ]
     if settings.user is not None:
