@@ -50,7 +50,7 @@ from ..bus import (
 from ..common import CYCLE_END_EVENTS, BusError, RunStatus, TransitionError, release_free_memory
 from ..config import DRIVER_KINDS, DaemonConfig, SettingsError, merged_settings, zenoh_config
 from ..cycle import CellDrivers, CycleContext, CycleRunner, CycleSpec, Interlock, SimulatedTruth
-from ..runs import RunStore, RunStoreError, list_runs
+from ..runs import RunStore, RunStoreError, list_runs, recover_run
 from ._simnode import SIM_COMPONENT, BusTruth, serve_truth, simulated_cell
 
 __all__ = ["ORCHESTRATOR", "Daemon", "serving_daemon", "software_versions"]
@@ -213,10 +213,16 @@ class Daemon:
             if summary.status != RunStatus.RUNNING:
                 continue
             try:
-                run = RunStore.open(summary.path)
-                run.finish(RunStatus.INTERRUPTED, "the daemon stopped while the cycle ran")
-                marked.append(run.run_id)
-                logger.warning("run %s was interrupted by a daemon restart", run.run_id)
+                # Mended, not only marked: a killed writer leaves headers that undercount
+                # the lines on disk (a reader would see a short or empty pass) and stages
+                # still "running".
+                recovered = recover_run(summary.path, "the daemon stopped while the cycle ran")
+                marked.append(recovered.run_id)
+                logger.warning(
+                    "run %s was interrupted by a daemon restart (%d line files mended)",
+                    recovered.run_id,
+                    len(recovered.mended),
+                )
             except RunStoreError as exc:
                 logger.error("cannot mark %s interrupted: %s", summary.path, exc)
         return marked

@@ -8,6 +8,7 @@ from ._report import (
 )
 from ._store import (
     EnviLineWriter,
+    RecoveredRun,
     RunRecord,
     RunStore,
     RunStoreError,
@@ -15,6 +16,7 @@ from ._store import (
     WriterOverflowError,
     jsonable,
     list_runs,
+    recover_run,
     write_json_atomic,
 )
 
@@ -22,11 +24,13 @@ __all__ = [
     "EnviLineWriter",
     "RunRecord",
     "RunStore",
+    "RecoveredRun",
     "RunStoreError",
     "RunSummary",
     "WriterOverflowError",
     "jsonable",
     "list_runs",
+    "recover_run",
     "write_json_atomic",
     "write_report",
 ]

@@ -20,8 +20,8 @@ names)::
      "status": "running" | "succeeded" | "failed" | "stopped" | "interrupted", "cause",
      "config", "versions", "drivers": {kind: {...}}, "scenario": {"name", "seed"} | null,
      "transitions": [{"time", "elapsed_s", "from", "to", "reason"}],
-     "stages": {name: {"status": "running" | "completed" | "failed", "started", "seconds",
-                       ...stage fields}},
+     "stages": {name: {"status": "running" | "completed" | "failed" | "interrupted",
+                       "started", "seconds", ...stage fields}},
      "results": {"auc_roc", "auc_pr", "exposed_before_px", "exposed_after_px",
                  "exposure_change_pct", "pushes": [...], ...},
      "events": [{"time", "kind", "message", ...}]}
@@ -41,6 +41,12 @@ threads and may record from them.
 header rewritten every `header_every` lines and at close, so a killed run's partial pass opens
 with the lines written so far. Its disk work runs on a thread of its own and the hand-off
 never waits: a writer that falls too far behind the camera raises `WriterOverflowError`.
+
+A process killed mid-run leaves a header that counts the lines of its last rewrite (up to
+`header_every` - 1 fewer than the data file holds, or 0), maybe a torn last line, and stages
+still "running". `recover_run`, which a restarted daemon calls on every run left "running",
+mends both: each raw header counts the whole lines on disk, and the run and its running
+stages are closed as interrupted with a cause.
 """
 
 from __future__ import annotations
@@ -95,6 +101,7 @@ __all__ = [
     "jsonable",
     "list_runs",
     "new_run_id",
+    "recover_run",
     "write_json_atomic",
 ]
 
@@ -175,7 +182,8 @@ class TransitionRecord(_Fixed):
 class StageEntry(_Open):
     """``stages.<name>``: its status and time, then the stage's own summary fields."""
 
-    status: Literal["running", "completed", "failed"]
+    status: Literal["running", "completed", "failed", "interrupted"]
+    """``interrupted``: the process died while it ran (`recover_run` closed it)."""
     started: IsoTime
     seconds: float = 0.0
     """Run time; 0 while running."""
@@ -511,6 +519,14 @@ class RunStore:
             if name not in self._record["stages"]:
                 self.stage_started(name)
             self._end_stage(name, "failed", {"cause": cause})
+
+    def stage_interrupted(self, name: str, cause: str) -> None:
+        """Close stage `name`, left running by a process that died, as interrupted.
+
+        Raises:
+            RunStoreError: If the stage was not started.
+        """
+        self._end_stage(name, "interrupted", {"cause": cause})
 
     def set_results(self, **values: Any) -> None:
         """Merge `values` into the record's results.
@@ -946,26 +962,160 @@ class EnviLineWriter:
         self.close()
 
     def _write_header(self) -> None:
-        import spectral.io.envi as envi
-
         metadata = raw_header(
             lines=self._lines,
             samples=self.samples,
             wavelengths=self._wavelengths.tolist(),
             description=self._description,
         )
-        # write_envi_header writes in place; a temporary file and a rename keep the header
-        # whole for a reader at every moment. The temporary name matches no pass pattern.
-        fd, temp = tempfile.mkstemp(
-            prefix=f".{self.header.name}.", suffix=".tmp", dir=self.header.parent
+        _write_envi_header_atomic(self.header, metadata)
+
+
+def _write_envi_header_atomic(header: Path, metadata: Mapping[str, Any]) -> None:
+    """Write an ENVI header through a temporary file and a rename.
+
+    write_envi_header writes in place; the rename keeps the header whole for a reader at every
+    moment. The temporary name (a dot file ending in .tmp) matches no pass pattern.
+    """
+    import spectral.io.envi as envi
+
+    fd, temp = tempfile.mkstemp(prefix=f".{header.name}.", suffix=".tmp", dir=header.parent)
+    try:
+        os.fchmod(fd, _FILE_MODE)
+    finally:
+        os.close(fd)
+    try:
+        envi.write_envi_header(temp, dict(metadata))
+        os.replace(temp, header)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+
+
+@dataclass(frozen=True)
+class MendedFile:
+    """One raw line file `recover_run` made consistent.
+
+    Attributes:
+        header: The ``.hdr`` path.
+        header_lines: The lines its header claimed.
+        lines: The whole lines on disk, which the header now claims.
+        truncated_bytes: Bytes of a torn trailing line cut from the data file.
+    """
+
+    header: Path
+    header_lines: int
+    lines: int
+    truncated_bytes: int
+
+
+@dataclass(frozen=True)
+class RecoveredRun:
+    """What `recover_run` did to one run folder.
+
+    Attributes:
+        run_id: The run.
+        mended: The raw line files whose header or data changed.
+        stages: The stages closed as interrupted.
+    """
+
+    run_id: str
+    mended: tuple[MendedFile, ...]
+    stages: tuple[str, ...]
+
+
+def _is_raw_line_header(metadata: Mapping[str, Any]) -> bool:
+    """Whether a header describes what `EnviLineWriter` writes (raw BIL uint16, no offset).
+
+    Only those are mended: a scene cube (float32) is written whole by `save_scene` and has no
+    partial state to repair.
+    """
+    try:
+        return (
+            int(metadata.get("data type", -1)) == 12
+            and str(metadata.get("interleave", "")).lower() == "bil"
+            and int(metadata.get("byte order", 0)) == 0
+            and int(metadata.get("header offset", 0)) == 0
         )
-        try:
-            os.fchmod(fd, _FILE_MODE)
-        finally:
-            os.close(fd)
-        try:
-            envi.write_envi_header(temp, metadata)
-            os.replace(temp, self.header)
-        except BaseException:
-            Path(temp).unlink(missing_ok=True)
-            raise
+    except (TypeError, ValueError):
+        return False
+
+
+def _mend_line_file(header: Path) -> MendedFile | None:
+    """Make `header` count the whole lines of its ``.bil``, cutting a torn last line.
+
+    Returns None when the file is not a raw line file or was consistent already.
+    """
+    import spectral.io.envi as envi
+
+    data = header.with_suffix(".bil")
+    if not data.is_file():
+        return None
+    try:
+        metadata = envi.read_envi_header(str(header))
+    except Exception as exc:  # an unreadable header is reported, not guessed at
+        raise RunStoreError(f"{header}: unreadable ENVI header ({exc})") from exc
+    if not _is_raw_line_header(metadata):
+        return None
+    try:
+        samples, bands = int(metadata["samples"]), int(metadata["bands"])
+        claimed = int(metadata.get("lines", 0))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RunStoreError(f"{header}: no samples, bands or lines ({exc})") from exc
+    line_bytes = samples * bands * 2
+    size = data.stat().st_size
+    whole, torn = divmod(size, line_bytes) if line_bytes > 0 else (0, size)
+    if whole == claimed and torn == 0:
+        return None
+    if torn:
+        # A line half written when the process died: its counts are not all there, so it is
+        # no line at all (and a reader would misplace every band after it).
+        with open(data, "r+b") as file:
+            file.truncate(whole * line_bytes)
+            os.fsync(file.fileno())
+    _write_envi_header_atomic(header, {**metadata, "lines": whole})
+    return MendedFile(header=header, header_lines=claimed, lines=whole, truncated_bytes=torn)
+
+
+def recover_run(path: Path, cause: str) -> RecoveredRun:
+    """Mend a run folder a killed process left behind, and close the run as interrupted.
+
+    Every raw line file (pass or reference, in any stage folder) gets a header that counts the
+    whole lines on disk, a torn trailing line cut; leftover temporary headers are removed;
+    each stage still "running" and the run itself are closed as ``interrupted`` with `cause`.
+    A run that has already ended is left as it is (only its files are checked).
+
+    Raises:
+        RunStoreError: If run.json or a raw header is unreadable.
+    """
+    run = RunStore.open(path)
+    mended: list[MendedFile] = []
+    for temp in sorted(path.rglob(".*.hdr.*.tmp")):
+        temp.unlink(missing_ok=True)  # a header rewrite cut short; the header itself is whole
+    for header in sorted(path.rglob("*.hdr")):
+        fixed = _mend_line_file(header)
+        if fixed is not None:
+            mended.append(fixed)
+            logger.warning(
+                "run %s: %s claimed %d lines, %d whole lines on disk%s",
+                run.run_id,
+                header.relative_to(path),
+                fixed.header_lines,
+                fixed.lines,
+                f" (cut a torn line of {fixed.truncated_bytes} B)" if fixed.truncated_bytes else "",
+            )
+    stages: list[str] = []
+    if run.status is RunStatus.RUNNING:
+        for name, entry in run.record["stages"].items():
+            if entry.get("status") == "running":
+                run.stage_interrupted(name, cause)
+                stages.append(name)
+        for fixed in mended:
+            run.add_event(
+                "recovered",
+                f"{fixed.header.relative_to(path)}: header said {fixed.header_lines} lines, "
+                f"{fixed.lines} whole lines on disk",
+                truncated_bytes=fixed.truncated_bytes,
+            )
+        run.finish(RunStatus.INTERRUPTED, cause)
+    return RecoveredRun(run_id=run.run_id, mended=tuple(mended), stages=tuple(stages))

@@ -507,3 +507,68 @@ def test_the_record_model_has_the_keys_create_writes(tmp_path):
     assert fields == SCHEMA_KEYS
     run = RunStore.create(tmp_path, label="t", config={})
     _runstore.RunRecord.model_validate(read(run))
+
+
+def _crashed_run(tmp_path: Path, lines_on_disk: int, torn_bytes: int) -> RunStore:
+    """A run folder as a SIGKILL mid-pass leaves it: header at 0, lines on disk, stage running."""
+    run = RunStore.create(tmp_path, label="crash", config={}, versions={})
+    run.stage_started("prepare")
+    run.stage_completed("prepare")
+    run.stage_started("scan")
+    scan = run.subdir("scan")
+    header = scan / "pass_0.hdr"
+    EnviLineWriter(header, WAVELENGTHS, header_every=64).close()  # the header says 0 lines
+    with open(header.with_suffix(".bil"), "ab") as data:
+        for k in range(lines_on_disk):
+            data.write(np.ascontiguousarray(line(k).T, dtype="<u2").tobytes())
+        data.write(b"\x01" * torn_bytes)
+    (scan / ".pass_0.hdr.abc123.tmp").write_text("half a header")  # a rewrite cut short
+    return run
+
+
+def test_recovery_mends_a_killed_pass_and_closes_the_run_and_its_stage_as_interrupted(tmp_path):
+    run = _crashed_run(tmp_path, lines_on_disk=42, torn_bytes=1001)
+    header = run.path / "scan" / "pass_0.hdr"
+    assert envi.open(str(header)).nrows == 0  # what a reader saw before the fix
+
+    recovered = _runstore.recover_run(run.path, "the daemon stopped while the cycle ran")
+
+    image = envi.open(str(header))
+    assert (image.nrows, image.ncols, image.nbands) == (42, 640, 273)
+    np.testing.assert_array_equal(np.asarray(image.load())[41], line(41))
+    assert header.with_suffix(".bil").stat().st_size == 42 * 640 * 273 * 2  # torn line cut
+    np.testing.assert_allclose(
+        [float(w) for w in image.metadata["wavelength"]], WAVELENGTHS, atol=1e-4
+    )
+    assert sorted(p.name for p in header.parent.iterdir()) == ["pass_0.bil", "pass_0.hdr"]
+    assert [(m.header_lines, m.lines, m.truncated_bytes) for m in recovered.mended] == [
+        (0, 42, 1001)
+    ]
+    assert recovered.stages == ("scan",)
+    record = read(run)
+    assert record["status"] == "interrupted"
+    assert record["cause"] == "the daemon stopped while the cycle ran"
+    assert record["stages"]["scan"]["status"] == "interrupted"
+    assert record["stages"]["scan"]["cause"] == "the daemon stopped while the cycle ran"
+    assert record["stages"]["prepare"]["status"] == "completed"
+    assert any(
+        e["kind"] == "recovered" and "42 whole lines" in e["message"] for e in record["events"]
+    )
+    # `runs list` reads it back, and a second recovery changes nothing.
+    (summary,) = list_runs(tmp_path)
+    assert summary.status == "interrupted" and summary.error is None
+    again = _runstore.recover_run(run.path, "again")
+    assert again.mended == () and again.stages == ()
+    assert read(run)["cause"] == "the daemon stopped while the cycle ran"
+
+
+def test_recovery_leaves_a_consistent_pass_and_a_scene_cube_alone(tmp_path):
+    run = _crashed_run(tmp_path, lines_on_disk=3, torn_bytes=0)
+    header = run.path / "scan" / "pass_0.hdr"
+    _runstore.recover_run(run.path, "restart")
+    before = header.read_bytes()
+    cube = run.subdir("scene") / "cube.hdr"
+    envi.save_image(str(cube), np.zeros((2, 3, 4), np.float32), interleave="bil")
+    cube_before = cube.read_bytes()
+    assert _runstore.recover_run(run.path, "restart").mended == ()
+    assert header.read_bytes() == before and cube.read_bytes() == cube_before
