@@ -99,14 +99,17 @@ def base_line(seed: int) -> np.ndarray:
 
 
 def stamp(counts: np.ndarray, index: int) -> None:
-    """Write `index` into the first two counts (32 bits), so order and identity are checkable."""
-    counts[0, 0] = index & 0xFFFF
-    counts[0, 1] = (index >> 16) & 0xFFFF
+    """Write `index` into the first two counts (24 bits), so order and identity are checkable.
+
+    12 bits a count: a count above the sensor's 4095 is refused by `encode_line`.
+    """
+    counts[0, 0] = index & 0xFFF
+    counts[0, 1] = (index >> 12) & 0xFFF
 
 
 def stamps(block: np.ndarray) -> np.ndarray:
     """The indices stamped into an (n, 640, 273) block."""
-    return block[:, 0, 0].astype(np.int64) | (block[:, 0, 1].astype(np.int64) << 16)
+    return block[:, 0, 0].astype(np.int64) | (block[:, 0, 1].astype(np.int64) << 12)
 
 
 class CountedSweep:

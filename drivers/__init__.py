@@ -17,6 +17,7 @@ from ._faults import FaultConfig, FaultInjector
 from ._protocol import (
     DEFAULT_TIMEOUT,
     LINE_BANDS,
+    LINE_MAX_COUNT,
     LINE_PIXELS,
     Arm,
     DeviceKind,
@@ -46,6 +47,7 @@ from ._ur3e import (
 __all__ = [
     "DEFAULT_TIMEOUT",
     "LINE_BANDS",
+    "LINE_MAX_COUNT",
     "LINE_PIXELS",
     "POSITION_LIMITS",
     "RAIL_TRAVEL",

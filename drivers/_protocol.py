@@ -36,6 +36,7 @@ from clutterscope.core import DEFAULT_LINE_CAMERA, CameraIntrinsics, check_array
 __all__ = [
     "DEFAULT_TIMEOUT",
     "LINE_BANDS",
+    "LINE_MAX_COUNT",
     "LINE_PIXELS",
     "Arm",
     "DeviceKind",
@@ -60,6 +61,10 @@ LINE_PIXELS = DEFAULT_LINE_CAMERA.width
 """Spatial pixels per pushbroom line (640, the cell's line camera)."""
 LINE_BANDS = DEFAULT_LINE_CAMERA.bands
 """Spectral bands per pushbroom line (273)."""
+
+LINE_MAX_COUNT = 4095
+"""Largest raw count of the cell's 12-bit pushbroom camera: a count above it is no reading
+the sensor can make (a corrupted line), not a bright pixel."""
 
 DeviceKind = Literal["lamp", "rail", "pushbroom", "tof", "arm"]
 
@@ -101,10 +106,20 @@ class PushbroomLine:
     def validate(self) -> None:
         """Check the line against the contract.
 
+        A float line (where NaN, inf or a negative count could hide) is refused, never cast:
+        a cast turns NaN into 0 and the line would be written as a dark one.
+
         Raises:
-            ValueError: If `counts` is not a (640, 273) uint16 array or a value is not finite.
+            ValueError: If `counts` is not a (640, 273) uint16 array, holds a count above
+                `LINE_MAX_COUNT`, or the timestamp or rail position is not finite.
         """
         check_array("counts", self.counts, (LINE_PIXELS, LINE_BANDS), np.uint16)
+        peak = int(self.counts.max())
+        if peak > LINE_MAX_COUNT:
+            raise ValueError(
+                f"counts reach {peak}, above the sensor's maximum {LINE_MAX_COUNT} "
+                f"({int(np.count_nonzero(self.counts > LINE_MAX_COUNT))} values)"
+            )
         if not (np.isfinite(self.timestamp) and np.isfinite(self.rail_position)):
             raise ValueError("timestamp and rail_position must be finite")
 
@@ -130,15 +145,28 @@ class TofFrame:
     def validate(self) -> None:
         """Check the frame against the contract.
 
+        NaN is the one "no return" mark of a depth pixel; an infinite or negative depth is no
+        measurement at all, so it is refused rather than read as a distance.
+
         Raises:
-            ValueError: On a wrong shape or dtype, a depth with no finite value, or a pose that
-                is not a rigid transform.
+            ValueError: On a wrong shape or dtype, a depth with no finite value, an infinite
+                or negative depth, a timestamp that is not finite, or a pose that is not a
+                rigid transform.
         """
         h, w = self.intrinsics.height, self.intrinsics.width
         check_array("rgb", self.rgb, (h, w, 3), np.uint8)
         check_array("depth", self.depth, (h, w), np.float32)
-        if not np.isfinite(self.depth).any():
+        finite = np.isfinite(self.depth)
+        if not finite.any():
             raise ValueError("depth has no finite value")
+        infinite = int(np.count_nonzero(np.isinf(self.depth)))
+        if infinite:
+            raise ValueError(f"depth holds {infinite} infinite values (NaN marks no return)")
+        negative = int(np.count_nonzero(self.depth[finite] < 0))
+        if negative:
+            raise ValueError(f"depth holds {negative} negative values")
+        if not np.isfinite(self.timestamp):
+            raise ValueError(f"timestamp {self.timestamp} is not finite")
         pose = np.asarray(self.world_T_camera)
         if pose.shape != (4, 4) or not np.allclose(pose[3], [0, 0, 0, 1]):
             raise ValueError("world_T_camera must be a 4 x 4 homogeneous transform")

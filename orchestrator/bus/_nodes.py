@@ -21,7 +21,7 @@ import logging
 import time
 from collections import OrderedDict
 from collections.abc import Awaitable, Callable
-from contextlib import AsyncExitStack
+from contextlib import AsyncExitStack, aclosing
 from types import TracebackType
 from typing import Any, Self
 
@@ -30,6 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from clutterscope.drivers import (
     Arm,
+    DriverCommandError,
     DriverError,
     Lamp,
     Lifecycle,
@@ -42,7 +43,7 @@ from clutterscope.drivers import (
 
 from ._session import Bus, Request, RpcError, RpcHandler, Served, dumps
 from ._tasks import TaskSet
-from ._wire import encode_frame, encode_line
+from ._wire import WireError, encode_frame, encode_line
 
 __all__ = ["PROTOCOL_VERSION", "DriverNode", "Params", "describe_error", "parse_params"]
 
@@ -435,18 +436,29 @@ class DriverNode:
     def _pushbroom_verbs(self, camera: Pushbroom) -> dict[str, RpcHandler]:
         lines_out = self.bus.publisher(self.bus.key(self.name, "data", "lines"), reliable=True)
 
+        def encoded(job: int, index: int, line: PushbroomLine, what: str) -> bytes:
+            # A line that breaks its contract fails the job with its number: never cast and
+            # sent on as a valid line (NaN would arrive as a dark 0).
+            try:
+                return encode_line(job, index, line)
+            except WireError as exc:
+                raise DriverCommandError(
+                    f"{what}: {exc}", device=self.name, code="bad_line"
+                ) from exc
+
         async def stream(job: int, p: _Timeout) -> dict[str, Any]:
             index = 0
-            async for line in camera.lines(timeout=p.timeout):
-                lines_out.put(encode_line(job, index, line))
-                index += 1
+            async with aclosing(camera.lines(timeout=p.timeout)) as lines:
+                async for line in lines:
+                    lines_out.put(encoded(job, index, line, "line stream"))
+                    index += 1
             return {"lines": index}
 
         async def dark(job: int, p: _Dark) -> dict[str, Any]:
             counts = await camera.dark_reference(p.n_lines, timeout=p.timeout)
             for index, frame in enumerate(counts):
                 line = PushbroomLine(seq=index, timestamp=0.0, rail_position=0.0, counts=frame)
-                lines_out.put(encode_line(job, index, line))
+                lines_out.put(encoded(job, index, line, "dark reference"))
             return {"lines": len(counts)}
 
         async def start_stream(request: Request) -> dict[str, Any]:
@@ -464,8 +476,11 @@ class DriverNode:
 
         async def capture(job: int, p: _Timeout) -> dict[str, Any]:
             frame = await tof.capture(timeout=p.timeout)
-            frame.validate()
-            frames_out.put(encode_frame(job, frame))
+            try:
+                data = encode_frame(job, frame)  # validated there: refused, never converted
+            except WireError as exc:
+                raise DriverCommandError(str(exc), device=self.name, code="bad_frame") from exc
+            frames_out.put(data)
             return {"width": frame.intrinsics.width, "height": frame.intrinsics.height}
 
         async def start_capture(request: Request) -> dict[str, Any]:

@@ -56,8 +56,20 @@ class LineFrame:
 
 
 def encode_line(job: int, index: int, line: PushbroomLine) -> bytes:
-    """The frame of one line (counts must be (pixels, bands) uint16)."""
-    counts = np.ascontiguousarray(line.counts, dtype="<u2")
+    """The frame of one line.
+
+    The line is checked against its contract first (`PushbroomLine.validate`): a float line
+    cast to uint16 here would turn NaN into 0 and go out as a valid dark line.
+
+    Raises:
+        WireError: If the line breaks its contract (wrong shape or dtype, a count above the
+            sensor's maximum, a timestamp or position that is not finite).
+    """
+    try:
+        line.validate()
+    except ValueError as exc:
+        raise WireError(f"line {index} (seq {line.seq}) refused: {exc}") from exc
+    counts = np.ascontiguousarray(line.counts, dtype="<u2")  # a byte-order copy at most
     pixels, bands = counts.shape
     header = _LINE.pack(
         _LINE_MAGIC, job, index, line.seq, line.timestamp, line.rail_position, pixels, bands
@@ -88,7 +100,15 @@ def decode_line(data: bytes) -> LineFrame:
 
 
 def encode_frame(job: int, frame: TofFrame) -> bytes:
-    """The frame of one ToF capture."""
+    """The frame of one ToF capture.
+
+    Raises:
+        WireError: If the frame breaks its contract (`TofFrame.validate`).
+    """
+    try:
+        frame.validate()
+    except ValueError as exc:
+        raise WireError(f"ToF frame refused: {exc}") from exc
     meta = {"intrinsics": frame.intrinsics.to_dict(), "timestamp": frame.timestamp}
     buffer = io.BytesIO()
     np.savez(

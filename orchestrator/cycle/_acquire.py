@@ -22,6 +22,7 @@ from clutterscope.core import (
     tof_entry,
 )
 from clutterscope.drivers import (
+    DriverCommandError,
     PushbroomLine,
     TofFrame,
 )
@@ -103,10 +104,12 @@ async def _sweep(
                 f"{record.seq[-1]} (line {len(record.seq)}); lines were lost or duplicated"
             )
         try:
+            # A line that breaks its contract (a float line, a count above the sensor's
+            # maximum, a wrong shape) faults the pass here: it is never cast and written.
             line.validate()
             writer.write(line.counts)
         except (ValueError, WriterOverflowError) as exc:
-            raise StageError(f"{what}: line seq {line.seq}: {exc}") from exc
+            raise StageError(f"{what}: line {len(record.seq)} (seq {line.seq}): {exc}") from exc
         record.seq.append(int(line.seq))
         record.timestamps.append(float(line.timestamp))
         record.rail_positions.append(float(line.rail_position))
@@ -114,11 +117,20 @@ async def _sweep(
             record.poses.append(ctx.geometry.world_T_camera(line.rail_position, flange))
 
     async def collect() -> None:
-        async with aclosing(pushbroom.lines(timeout=s.line_timeout)) as stream:
-            async for line in stream:
-                take(line)
-                if max_lines is not None and len(record.seq) >= max_lines:
-                    break
+        try:
+            async with aclosing(pushbroom.lines(timeout=s.line_timeout)) as stream:
+                async for line in stream:
+                    take(line)
+                    if max_lines is not None and len(record.seq) >= max_lines:
+                        break
+        except DriverCommandError as exc:
+            if exc.code != "bad_line":
+                raise
+            # The node refused to send a line that breaks its contract: the fault names the
+            # pass, and the line's number (the lines taken so far).
+            raise StageError(
+                f"{what}: line {len(record.seq)} refused by the camera node: {exc}"
+            ) from exc
 
     travel = abs(rail_end - rail.position)
     ctx.commanded(pushbroom)
@@ -138,6 +150,19 @@ async def _sweep(
             "the line poses are not known"
         )
     return record
+
+
+def _check_reference(block: npt.NDArray[Any], what: str) -> None:
+    """Each line of a reference recorded at once, checked as a streamed line is.
+
+    Raises:
+        StageError: Naming the first line that breaks the line contract.
+    """
+    for index, counts in enumerate(block):
+        try:
+            PushbroomLine(seq=index, timestamp=0.0, rail_position=0.0, counts=counts).validate()
+        except ValueError as exc:
+            raise StageError(f"{what}: line {index}: {exc}") from exc
 
 
 @asynccontextmanager
@@ -218,6 +243,7 @@ async def prepare(ctx: CycleContext) -> dict[str, Any]:
             raise StageError(
                 f"dark reference: shape {dark.shape}, expected {s.reference_lines} lines"
             )
+        _check_reference(dark, "dark reference")
         async with _line_writer(
             scan_dir / SCAN_FILES.dark, wavelengths, description="dark reference, shutter closed"
         ) as writer:
