@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from ._client import DaemonClient
     from ._keys import ORCHESTRATOR, SIM_COMPONENT
     from ._nodes import PROTOCOL_VERSION, DriverNode, Params, parse_params
-    from ._proxies import PROXIES, DriverProxy
+    from ._proxies import PROXIES, DriverProxy, LampProxy
     from ._router import run_router
     from ._session import Bus, Request, RpcError, Served, dumps
     from ._tasks import TaskSet
@@ -27,6 +27,7 @@ __all__ = [
     "DaemonClient",
     "DriverNode",
     "DriverProxy",
+    "LampProxy",
     "ORCHESTRATOR",
     "PROTOCOL_VERSION",
     "PROXIES",
@@ -46,6 +47,7 @@ _HOME = {
     "DaemonClient": "_client",
     "DriverNode": "_nodes",
     "DriverProxy": "_proxies",
+    "LampProxy": "_proxies",
     "ORCHESTRATOR": "_keys",
     "PROTOCOL_VERSION": "_nodes",
     "PROXIES": "_proxies",

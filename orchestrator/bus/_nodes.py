@@ -1,7 +1,8 @@
 """Driver nodes: one device served on the bus, in the daemon's process or in its own.
 
 A node enters its device, declares the liveliness token
-``clutterscope/<cell>/<name>/alive/<kind>/<version>``, publishes the device's state on
+``clutterscope/<cell>/<name>/alive/<kind>/<version>/<incarnation>``, publishes the device's
+state on
 ``<name>/state`` (and answers it as a retained value), and serves its commands on
 ``<name>/rpc/<verb>``. Quick commands (`stop`) answer when done; commands that move or
 acquire answer at once with a job id and report on ``<name>/events`` as
@@ -11,13 +12,27 @@ as `clutterscope.orchestrator.bus._wire` frames, reliably.
 
 Every request is validated (a pydantic model per verb, unknown fields refused) before it
 reaches the device, so a malformed or hostile request gets an error reply and changes nothing.
+
+A node's incarnation is a random id drawn when the node is made: it is in the token, every
+state, `describe`, every job record and event, and in the high bits of every job id
+(`job_id`), so a proxy tells a restarted node from the one that died and a late result of the
+dead one's job 20 never completes the new one's. On leaving, a node brings its device to rest
+(a stop; for a lamp, the lamp policy), publishes a final state (``"status": "stopped"``,
+``"ready": false``), then withdraws its token; a node killed outright can do none of that,
+and its proxies take the token's loss as the last word (`DriverProxy`).
+
+A lamp node applies the lamp policy (`LampPolicy`) itself, since no cycle may be left to do
+it: on an e-stop the orchestrator publishes, when the orchestrator leaves the bus, and when
+the node stops.
 """
 
 from __future__ import annotations
 
 import asyncio
 import itertools
+import json
 import logging
+import secrets
 import time
 from collections import OrderedDict
 from collections.abc import Awaitable, Callable
@@ -41,9 +56,11 @@ from clutterscope.drivers import (
     Tof,
 )
 
+from ..config import LampPolicy
+from ._keys import ORCHESTRATOR
 from ._session import Bus, Request, RpcError, RpcHandler, Served, dumps
 from ._tasks import TaskSet
-from ._wire import WireError, encode_frame, encode_line
+from ._wire import WireError, encode_frame, encode_line, job_id
 
 __all__ = ["PROTOCOL_VERSION", "DriverNode", "Params", "describe_error", "parse_params"]
 
@@ -59,6 +76,13 @@ _HEARTBEAT = 1.0
 _JOBS_KEPT = 256
 """Finished jobs whose status `rpc/job` still answers."""
 _MAX_TIMEOUT = 86_400.0
+_SAFE_TIMEOUT = 2.0
+"""Wall seconds a safe-state action of the node's own (a stop, the lamp off) may take."""
+
+
+def new_incarnation() -> int:
+    """A random incarnation id, 1 .. 2**32 - 1 (a clash of two is one in four billion)."""
+    return secrets.randbelow((1 << 32) - 1) + 1
 
 
 class Params(BaseModel):
@@ -100,7 +124,7 @@ class _Dark(_Timeout):
 
 
 class _Job(Params):
-    job: int = Field(ge=0)
+    job: int = Field(ge=0, lt=1 << 64)
 
 
 def describe_error(exc: BaseException) -> dict[str, Any]:
@@ -138,14 +162,25 @@ class DriverNode:
         backend: The backend's name ("mock", ...), reported in `describe`.
         enter: Whether the node enters (connects) and leaves the device; False serves a device
             whose lifetime something else owns (the simulated cell enters its five mocks).
+        lamp_policy: For a lamp, what the node does on an e-stop, when the orchestrator leaves
+            the bus and when the node stops: "keep_on" leaves the lamp on, the others switch
+            it off.
 
     `async with DriverNode(...)`: connects the device, then declares the token, the queryables
     and the state publisher; leaving stops serving the verbs, cancels running jobs and waits
-    for them, stops and disconnects the device, and withdraws the token.
+    for them, brings the device to rest, publishes the final state, withdraws the token, and
+    disconnects the device.
     """
 
     def __init__(
-        self, bus: Bus, name: str, device: Lifecycle, *, backend: str, enter: bool = True
+        self,
+        bus: Bus,
+        name: str,
+        device: Lifecycle,
+        *,
+        backend: str,
+        enter: bool = True,
+        lamp_policy: LampPolicy = "keep_on",
     ) -> None:
         self.bus = bus
         self._enter_device = enter
@@ -153,6 +188,11 @@ class DriverNode:
         self.device = device
         self.kind = device.kind
         self.backend = backend
+        self.lamp_policy: LampPolicy = lamp_policy
+        self.incarnation = new_incarnation()
+        """This node's incarnation: a restart of the node draws another."""
+        self._token: Any = None  # the liveliness token, withdrawn on leaving
+        self._serving = False
         self._jobs: OrderedDict[int, dict[str, Any]] = OrderedDict()
         self._job_tasks = TaskSet(f"{name} node jobs")
         self._loops = TaskSet(f"{name} node")  # the state publisher and the watchdog
@@ -187,7 +227,9 @@ class DriverNode:
             await self._stack.enter_async_context(self.device)
         try:
             # Left in reverse: the verbs stop (no new jobs), the jobs are cancelled and
-            # awaited, the state publisher and the watchdog end, then the device.
+            # awaited, the state publisher and the watchdogs end, the device comes to rest
+            # and the final state goes out (then the token), then the device.
+            self._stack.push_async_callback(self._leave)
             self._stack.push_async_callback(self._loops.aclose)
             self._stack.push_async_callback(self._job_tasks.aclose)
             handlers = {**self._verbs(), "job": self._job_status, "describe": self._describe}
@@ -197,7 +239,12 @@ class DriverNode:
             self.bus.serve_value(self.bus.key(self.name, "state"), lambda: self._snapshot)
             self._loops.spawn(self._publish_state(), name=f"{self.name}-state")
             self._loops.spawn(self._watch_orchestrator(), name=f"{self.name}-dog")
-            self.bus.declare_token(self.bus.key(self.name, "alive", self.kind, PROTOCOL_VERSION))
+            if self.kind == "lamp":
+                self._loops.spawn(self._watch_estop(), name=f"{self.name}-estop")
+            self._token = self.bus.declare_token(
+                self.bus.key(self.name, "alive", self.kind, PROTOCOL_VERSION, str(self.incarnation))
+            )
+            self._serving = True
         except BaseException:
             await self._stack.aclose()
             raise
@@ -217,7 +264,13 @@ class DriverNode:
 
     def _state(self) -> dict[str, Any]:
         dev: Any = self.device
-        state: dict[str, Any] = {"kind": self.kind, "time": time.time()}
+        state: dict[str, Any] = {
+            "kind": self.kind,
+            "time": time.time(),
+            "incarnation": self.incarnation,
+            "status": "serving",
+            "ready": True,
+        }
         # By kind, not isinstance: runtime Protocol checks cost ~0.2 ms, 50 times a second.
         if self.kind == "lamp":
             s = dev.state
@@ -279,24 +332,85 @@ class DriverNode:
         A daemon that dies mid-move cannot run its backstop; its liveliness token going is
         the node's cue to bring the device to rest itself.
         """
-        tokens = self.bus.watch_liveliness(self.bus.key("orchestrator", "alive", "**"))
+        tokens = self.bus.watch_liveliness(self.bus.key(ORCHESTRATOR, "alive", "**"))
         async for _key, alive in tokens:
-            if alive or not isinstance(self.device, Stoppable):
+            if alive:
                 continue
-            self._log.warning("%s: the orchestrator left the bus; stopping the device", self.name)
-            try:
-                async with asyncio.timeout(2.0):
-                    await self.device.stop(success=False)
-            except (DriverError, TimeoutError, RuntimeError) as exc:
-                self._log.error(
-                    "%s: stopping after the orchestrator left failed: %s", self.name, exc
-                )
+            self._log.warning("%s: the orchestrator left the bus", self.name)
+            await self._bring_to_rest("the orchestrator left the bus")
+
+    async def _watch_estop(self) -> None:
+        """A lamp node's own e-stop: the lamp policy when the orchestrator enters ESTOPPED.
+
+        The orchestrator's e-stop stops what moves but has no verb for a lamp outside a
+        cycle; the node hears the transition on the orchestrator's events and acts itself.
+        """
+        events = self.bus.subscribe(
+            self.bus.key(ORCHESTRATOR, "events"),
+            lambda sample: json.loads(sample.payload.to_bytes()),
+            reliable=True,
+        )
+        try:
+            async for event in events:
+                if (
+                    isinstance(event, dict)
+                    and event.get("event") == "orchestrator.transition"
+                    and event.get("to") == "ESTOPPED"
+                ):
+                    await self._bring_to_rest(f"emergency stop ({event.get('reason', '')})")
+        finally:
+            events.close()
+
+    async def _bring_to_rest(self, why: str) -> None:
+        """Stop a stoppable device; apply the lamp policy to a lamp. Never raises."""
+        dev: Any = self.device
+        try:
+            async with asyncio.timeout(_SAFE_TIMEOUT):
+                if isinstance(dev, Stoppable):
+                    await dev.stop(success=False)
+                elif isinstance(dev, Lamp) and self.lamp_policy != "keep_on" and dev.state.on:
+                    self._log.warning(
+                        "%s: %s; lamp policy %s: switching the lamp off",
+                        self.name,
+                        why,
+                        self.lamp_policy,
+                    )
+                    await dev.ensure_off(timeout=_SAFE_TIMEOUT)
+        except (DriverError, TimeoutError, RuntimeError) as exc:
+            self._log.error("%s: bringing the device to rest (%s) failed: %s", self.name, why, exc)
+
+    async def _leave(self) -> None:
+        """The node's last acts: the device at rest, a final state, the token withdrawn.
+
+        A proxy that follows the node then holds a state that says the device is stopped
+        (not a `moving: true` from mid-move, kept for good), and then sees the token go.
+        """
+        if not self._serving:
+            return
+        self._serving = False
+        await self._bring_to_rest("the node is stopping")
+        try:
+            final = self._state() | {"status": "stopped", "ready": False, "busy": []}
+            self._snapshot = final
+            self._state_pub.put(dumps(final))
+        except Exception:  # a bus already failing: the token's loss still tells the proxies
+            self._log.exception("%s: publishing the final state failed", self.name)
+        if self._token is not None:
+            self.bus.withdraw(self._token)
+            self._token = None
 
     # -- jobs ----------------------------------------------------------------------------
 
     def _event(self, operation: str, phase: str, **fields: Any) -> None:
         self._events.put(
-            dumps({"event": f"{self.kind}.{operation}.{phase}", "time": time.time(), **fields})
+            dumps(
+                {
+                    "event": f"{self.kind}.{operation}.{phase}",
+                    "time": time.time(),
+                    "incarnation": self.incarnation,
+                    **fields,
+                }
+            )
         )
 
     def _start_job(
@@ -304,8 +418,13 @@ class DriverNode:
     ) -> dict[str, Any]:
         if self._job_tasks.closed:
             raise RpcError("unavailable", f"the {self.name} node is shutting down")
-        job = next(self._ids)
-        record: dict[str, Any] = {"job": job, "operation": operation, "status": "running"}
+        job = job_id(self.incarnation, next(self._ids))
+        record: dict[str, Any] = {
+            "job": job,
+            "incarnation": self.incarnation,
+            "operation": operation,
+            "status": "running",
+        }
         self._jobs[job] = record
         while len(self._jobs) > _JOBS_KEPT:
             self._jobs.popitem(last=False)
@@ -335,7 +454,7 @@ class DriverNode:
                 )
 
         self._job_tasks.spawn(run(), name=f"{self.name}-{operation}-{job}")
-        return {"job": job, "accepted": operation}
+        return {"job": job, "incarnation": self.incarnation, "accepted": operation}
 
     async def _job_status(self, request: Request) -> dict[str, Any]:
         job = parse_params(_Job, request).job
@@ -351,6 +470,7 @@ class DriverNode:
             "backend": self.backend,
             "device": getattr(self.device, "device", self.name),
             "protocol": PROTOCOL_VERSION,
+            "incarnation": self.incarnation,
             "started": self._started,
         }
         if isinstance(self.device, Pushbroom):

@@ -10,6 +10,13 @@ the node's liveliness token. Losing the token fails every wait in progress at on
 `DriverConnectError` ("connection_lost"), which is how a killed driver process faults a
 cycle within the bus's link-loss detection time rather than at the end of a timeout.
 
+The token's loss is authoritative: a node killed outright publishes no last state, so the
+proxy's view of the device becomes "gone" (``"status": "gone"``, not moving, not busy) and
+later publications of that incarnation are ignored. The token names the node's incarnation;
+the proxy talks to one incarnation at a time and drops the results, lines and frames of any
+other (a late result of a dead node's job), and a node that comes back as a new incarnation
+fails the jobs still waiting on the old one.
+
 Bus failures map onto the driver errors: no responder -> `DriverConnectError`, a request
 that timed out -> `DriverTimeoutError`, an error reply -> the error class the node named.
 """
@@ -47,7 +54,7 @@ from clutterscope.drivers import (
 from ..common import BusError, NoResponder, RemoteError, RequestTimeout
 from ._session import Bus, Subscription
 from ._tasks import TaskSet
-from ._wire import LineFrame, decode_frame, decode_line
+from ._wire import LineFrame, decode_frame, decode_line, job_incarnation
 
 __all__ = [
     "PROXIES",
@@ -76,6 +83,17 @@ _JOB_GRACE = 10.0
 timeout itself and reports its failure; the grace covers transport and rendering time)."""
 _TAIL_GRACE = 1.0
 """Wall seconds to wait for data frames still in flight after their job's completion event."""
+
+
+def _incarnation_of(key: str) -> int | None:
+    """The incarnation a node's token key ends in (``.../alive/<kind>/<version>/<id>``)."""
+    chunks = key.rsplit("/alive/", 1)[-1].split("/")
+    if len(chunks) < 3:
+        return None  # a node of before incarnations: followed as before, unfiltered
+    try:
+        return int(chunks[2])
+    except ValueError:
+        return None
 
 
 def _error_from(fields: dict[str, Any], device: str) -> DriverError:
@@ -120,6 +138,9 @@ class DriverProxy:
         self._tasks = TaskSet(f"{self.name} proxy", on_failure=self._follower_failed)
         self._failure: str | None = None
         self._entered = False
+        self._incarnation: int | None = None  # the node's incarnation the proxy follows
+        self._gone: set[int] = set()  # incarnations whose token went: their word is void
+        self._lost_cause = "left the bus"
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r}, alive={self.alive})"
@@ -213,6 +234,8 @@ class DriverProxy:
         """
         if not isinstance(state, dict):
             return
+        if state.get("incarnation") in self._gone:
+            return  # a dead node's publication, late: its token's loss said the last word
         try:
             stamp = float(state.get("time", 0.0))
         except (TypeError, ValueError):  # a malformed message must not end the following
@@ -227,14 +250,32 @@ class DriverProxy:
         async for state in sub:
             self._update_state(state)
 
+    def _foreign(self, incarnation: Any) -> bool:
+        """Whether a message of `incarnation` is not from the node the proxy talks to."""
+        if incarnation in self._gone:
+            return True
+        return (
+            isinstance(incarnation, int)
+            and self._incarnation is not None
+            and incarnation != self._incarnation
+        )
+
     async def _follow_events(self, sub: Subscription[Any]) -> None:
         async for event in sub:
             if not isinstance(event, dict) or not isinstance(event.get("job"), int):
                 continue
             if str(event.get("event", "")).endswith(".started"):
                 continue
-            self._update_state(event.get("state"))
             job = event["job"]
+            incarnation = event.get("incarnation", job_incarnation(job) or None)
+            if self._foreign(incarnation):
+                # A result of a node the proxy no longer talks to (it died or restarted): its
+                # jobs already failed here, and nothing may take this for a job of the new one.
+                logger.info(
+                    "%s: dropping job %d's result from incarnation %s", self.name, job, incarnation
+                )
+                continue
+            self._update_state(event.get("state"))
             waiter = self._waiters.pop(job, None)
             if waiter is not None and not waiter.done():
                 waiter.set_result(event)
@@ -244,16 +285,58 @@ class DriverProxy:
                     self._events.pop(next(iter(self._events)))
 
     async def _follow_liveliness(self, sub: Subscription[tuple[str, bool]]) -> None:
-        async for _key, alive in sub:
+        async for key, alive in sub:
+            incarnation = _incarnation_of(key)
             if alive:
+                if incarnation is not None and incarnation in self._gone:
+                    continue  # a stale PUT of a token already gone
+                if incarnation is not None and incarnation != self._incarnation:
+                    if self._incarnation is not None:
+                        # Back as another process before its old token's loss reached us.
+                        logger.warning(
+                            "%s: the node restarted (incarnation %d -> %d)",
+                            self.name,
+                            self._incarnation,
+                            incarnation,
+                        )
+                        self._gone.add(self._incarnation)
+                        self._lost_cause = "restarted"
+                        self._forget()
+                    self._incarnation = incarnation
                 self._lost.clear()
                 self._alive.set()
-            elif self._alive.is_set():
+            elif incarnation is not None and incarnation != self._incarnation:
+                self._gone.add(incarnation)  # an old incarnation's token, already replaced
+            elif self._alive.is_set() and not self._lost.is_set():
                 logger.warning("%s: the node's liveliness token is gone", self.name)
+                if incarnation is not None:
+                    self._gone.add(incarnation)
+                self._lost_cause = "left the bus"
                 self._lost.set()
-                for waiter in self._waiters.values():
-                    if not waiter.done():
-                        waiter.set_exception(self._lost_error())
+                self._state = self._gone_state()
+                self._forget()
+
+    def _gone_state(self) -> dict[str, Any]:
+        """The device as its token's loss leaves it: gone, so neither moving nor busy.
+
+        What the node last said while alive (a `moving: true` from mid-move) is void: the
+        process that could move it is gone. The last readbacks (position, joints) stay.
+        """
+        gone: dict[str, Any] = {**self._state, "status": "gone", "ready": False, "busy": []}
+        at_rest = {"moving": False, "velocity": 0.0, "target": None}
+        gone |= {k: v for k, v in at_rest.items() if k in gone}
+        return gone
+
+    def _forget(self) -> None:
+        """The node the proxy talked to is gone: its pending jobs fail, its late data goes."""
+        for waiter in self._waiters.values():
+            if not waiter.done():
+                waiter.set_exception(self._lost_error())
+        self._events.clear()
+        self._forget_data()
+
+    def _forget_data(self) -> None:
+        """Subclass hook: drop data frames that arrived ahead of their job's reply."""
 
     def _follower_failed(self, task: asyncio.Task[Any], exc: BaseException) -> None:
         """A follower task failed: the proxy is blind to its node, so it counts as lost."""
@@ -277,7 +360,8 @@ class DriverProxy:
                 code="proxy_failed",
             )
         return DriverConnectError(
-            f"the {self.kind} node {self.name!r} left the bus",
+            f"the {self.kind} node {self.name!r} {self._lost_cause}; "
+            "its jobs in progress are lost (the device may have stopped anywhere)",
             device=self.device,
             code="connection_lost",
         )
@@ -438,8 +522,13 @@ class TofProxy(DriverProxy):
         self._frame_arrived = asyncio.Event()
         self._tasks.spawn(self._collect(), name=f"{self.name}-proxy-frames")
 
+    def _forget_data(self) -> None:
+        self._frames.clear()
+
     async def _collect(self) -> None:
         async for job, frame in self._frame_sub:
+            if self._foreign(job_incarnation(job) or None):
+                continue  # a frame of a node the proxy no longer talks to
             self._frames[job] = frame
             while len(self._frames) > 4:
                 self._frames.pop(next(iter(self._frames)))
@@ -493,11 +582,16 @@ class PushbroomProxy(_StoppableProxy):
         self._wavelengths = np.asarray(info["wavelengths"], dtype=np.float64)
         return self
 
+    def _forget_data(self) -> None:
+        self._early.clear()
+
     async def _route(self) -> None:
         async for frame in self._line_sub:
             queue = self._queues.get(frame.job)
             if queue is not None:
                 queue.put_nowait(frame)
+            elif self._foreign(job_incarnation(frame.job) or None):
+                continue  # a line of a node the proxy no longer talks to
             else:
                 # Lines can overtake the reply that names their job; keep them until it lands,
                 # but only for a few recent jobs.

@@ -448,6 +448,15 @@ class Bus:
         self._declared.append(token)
         return token
 
+    def withdraw(self, token: zenoh.LivelinessToken) -> None:
+        """Withdraw a token of `declare_token` before the bus closes (a node that leaves)."""
+        if token in self._declared:
+            self._declared.remove(token)
+        try:
+            token.undeclare()  # type: ignore[no-untyped-call]
+        except zenoh.ZError as error:
+            logger.debug("withdrawing a token: %s", error)
+
     def publisher(self, key: str, *, reliable: bool = False) -> zenoh.Publisher:
         """A publisher on `key`: `reliable` blocks under congestion instead of dropping."""
         if reliable:

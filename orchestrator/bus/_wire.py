@@ -8,7 +8,8 @@ magic "CSL1" | job u64 | index u64 | seq u64 | timestamp f64 | rail_position f64
              | pixels u16 | bands u16 | counts: pixels*bands uint16 little-endian
 ```
 
-`job` names the acquisition the line belongs to (the node's job id), `index` counts the
+`job` names the acquisition the line belongs to (the node's job id: its incarnation in the
+high 32 bits, `job_id`), `index` counts the
 lines of that job from 0 so that the receiver sees a lost line as a gap, and `seq` is the
 camera's own sequence number. A ToF frame is "CSF1", the job id, then an ``.npz`` of the
 arrays and a JSON header (intrinsics, timestamp).
@@ -27,13 +28,42 @@ import numpy.typing as npt
 from clutterscope.core import CameraIntrinsics
 from clutterscope.drivers import PushbroomLine, TofFrame
 
-__all__ = ["LineFrame", "WireError", "decode_frame", "decode_line", "encode_frame", "encode_line"]
+__all__ = [
+    "LineFrame",
+    "WireError",
+    "decode_frame",
+    "decode_line",
+    "encode_frame",
+    "encode_line",
+    "job_id",
+    "job_incarnation",
+]
 
 _LINE = struct.Struct("<4sQQQddHH")
 _LINE_MAGIC = b"CSL1"
 _FRAME = struct.Struct("<4sQ")
 _FRAME_MAGIC = b"CSF1"
 _MAX_FRAME_BYTES = 64 << 20
+
+
+_INCARNATION_SHIFT = 32
+
+
+def job_id(incarnation: int, number: int) -> int:
+    """The id of a node's job `number` (from 1) in its `incarnation` (1 .. 2**32 - 1).
+
+    Each node numbers its jobs from 1 again when it restarts; the incarnation in the high bits
+    keeps a restarted node's job 20 apart from the dead one's, so a late result of the old job
+    can never complete the new one. The id fits the frames' u64 and JSON's integers.
+    """
+    if not 0 < incarnation < 1 << _INCARNATION_SHIFT or not 0 < number < 1 << _INCARNATION_SHIFT:
+        raise ValueError(f"job_id: incarnation {incarnation} or number {number} out of range")
+    return (incarnation << _INCARNATION_SHIFT) | number
+
+
+def job_incarnation(job: int) -> int:
+    """The incarnation of the node that ran `job` (0 for an id of no incarnation)."""
+    return job >> _INCARNATION_SHIFT
 
 
 class WireError(ValueError):

@@ -6,6 +6,7 @@ Pydantic models, validated before anything starts.
 from ._config import (
     DRIVER_KINDS,
     DaemonConfig,
+    LampPolicy,
     SimulationConfig,
     ZenohSettings,
     default_config,
@@ -24,6 +25,7 @@ __all__ = [
     "CycleSettings",
     "DRIVER_KINDS",
     "DaemonConfig",
+    "LampPolicy",
     "SettingsError",
     "SimulationConfig",
     "ZenohSettings",

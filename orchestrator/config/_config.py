@@ -57,6 +57,7 @@ __all__ = [
     "DriverKind",
     "DriverNodeConfig",
     "DriversConfig",
+    "LampPolicy",
     "RunStoreConfig",
     "SafetyConfig",
     "SimulationConfig",
@@ -71,6 +72,10 @@ __all__ = [
 ]
 
 DriverKind = Literal["lamp", "rail", "pushbroom", "tof", "arm"]
+LampPolicy = Literal["keep_on", "off_on_fault", "off_after_cycle"]
+"""What the lamp does when a cycle ends, and what its node does on a fault of its own (an
+e-stop, its orchestrator gone, the node stopping): keep_on leaves it on; the others switch it
+off."""
 """A device kind; the same names as `clutterscope.drivers.DeviceKind`."""
 
 DRIVER_KINDS: tuple[str, ...] = get_args(DriverKind)
@@ -309,7 +314,7 @@ class DaemonConfig(_Model):
     """Safety envelope distances, m."""
     run_store: RunStoreConfig = Field(default_factory=RunStoreConfig)
     """Where runs are written."""
-    lamp_policy: Literal["keep_on", "off_on_fault", "off_after_cycle"] = "keep_on"
+    lamp_policy: LampPolicy = "keep_on"
     """keep_on: stays on; off_on_fault: off when a cycle faults; off_after_cycle: off after each."""
     timeouts: TimeoutsConfig = Field(default_factory=TimeoutsConfig)
     """Bounds on waits, s."""
@@ -391,6 +396,7 @@ class DaemonConfig(_Model):
                 "zenoh": self.node_zenoh,
                 "simulation": self.simulation,
                 "timeouts": self.timeouts,
+                "lamp_policy": self.lamp_policy,
             }
         )
 
@@ -410,6 +416,9 @@ class DriverNodeConfig(_Model):
     """The simulated cell, for a mock backend (a remote mock simulates a cell of its own)."""
     timeouts: TimeoutsConfig
     """Bounds on waits, s."""
+    lamp_policy: LampPolicy = "keep_on"
+    """`DaemonConfig.lamp_policy`: a lamp node applies it itself on an e-stop, when the
+    orchestrator leaves the bus and when it stops."""
 
 
 # --- loading -------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from clutterscope.drivers import DriverError, Stoppable
 
@@ -37,6 +37,7 @@ from ..common import (
     Transition,
     TransitionError,
 )
+from ..config import LampPolicy
 from ..runs import RunStore
 from ._stages import STAGE_FUNCTIONS, CellDrivers, CycleContext, CycleSettings
 
@@ -44,7 +45,6 @@ __all__ = ["CycleRunner", "CycleSpec", "Interlock", "LampPolicy"]
 
 logger = logging.getLogger(__name__)
 
-LampPolicy = Literal["keep_on", "off_on_fault", "off_after_cycle"]
 
 _INTERLOCK_PERIOD = 0.05
 """Seconds between interlock checks while a cycle runs."""
@@ -236,9 +236,11 @@ class CycleRunner:
     async def estop(self, reason: str = "emergency stop") -> None:
         """Cancel any cycle and stop every device now; latched until `reset`."""
         if self.busy:
-            await self._cancel(("estop", reason))
+            await self._cancel(("estop", reason))  # the cycle's end applies the lamp policy
         else:
             await self._stop_devices(self._all_devices(), success=False)
+            # An e-stop is a fault with or without a cycle: the lamp too (off_on_fault).
+            await self._apply_lamp_policy(failed=True)
             if self.state is not CycleState.ESTOPPED:
                 self.machine.transition(CycleState.ESTOPPED, reason)
         self.last_error = reason

@@ -40,6 +40,7 @@ from ..bus import (
     Bus,
     DriverNode,
     DriverProxy,
+    LampProxy,
     Params,
     Request,
     RpcError,
@@ -168,6 +169,7 @@ class Daemon:
             self._interrupted = self._mark_interrupted_runs()
             await self._start_embedded(stack, bus)
             await self._enter_proxies(stack, bus)
+            await self._lamp_policy_at_start()
             drivers = CellDrivers(**{k: self._proxies[k] for k in DRIVER_KINDS})  # type: ignore[arg-type]
             timeouts = self.config.timeouts
             self.runner = CycleRunner(
@@ -227,6 +229,26 @@ class Daemon:
                 logger.error("cannot mark %s interrupted: %s", summary.path, exc)
         return marked
 
+    async def _lamp_policy_at_start(self) -> None:
+        """Switch off a lamp left on by a daemon that died, as the lamp policy says.
+
+        No cycle runs at start, so a lamp found on was left by the previous daemon: after
+        each cycle (off_after_cycle) it would have gone off, and after a run it left
+        interrupted (a fault: off_on_fault) too. A failure is logged; the daemon serves on.
+        """
+        lamp = self._proxies["lamp"]
+        policy = self.config.lamp_policy
+        off = policy == "off_after_cycle" or (policy == "off_on_fault" and bool(self._interrupted))
+        if not off or not isinstance(lamp, LampProxy) or not lamp.state.on:
+            return
+        logger.warning(
+            "the lamp is on with no cycle running; lamp policy %s: switching off", policy
+        )
+        try:
+            await lamp.ensure_off(timeout=self.config.timeouts.stop)
+        except (DriverError, TimeoutError) as exc:
+            logger.error("lamp policy %s at start: switching the lamp off failed: %s", policy, exc)
+
     async def _start_embedded(self, stack: AsyncExitStack, bus: Bus) -> None:
         drivers = self.config.drivers
         embedded = [k for k in DRIVER_KINDS if drivers.entry(k).node == "embedded"]
@@ -240,7 +262,14 @@ class Daemon:
                 bus.hold_time_during_requests(cell.clock)
             for kind in mocks:
                 device = getattr(cell, kind)
-                node = DriverNode(bus, kind, device, backend="mock", enter=False)
+                node = DriverNode(
+                    bus,
+                    kind,
+                    device,
+                    backend="mock",
+                    enter=False,
+                    lamp_policy=self.config.lamp_policy,
+                )
                 await stack.enter_async_context(node)
                 self._cell_nodes.append(node)
             serve_truth(bus, SimulatedTruth(cell), load_scenario=self._load_scenario)
@@ -254,7 +283,13 @@ class Daemon:
                 raise RuntimeError(f"drivers.{kind}: {exc}") from exc
             plugin_device: Lifecycle = cls(**entry.params)
             await stack.enter_async_context(
-                DriverNode(bus, kind, plugin_device, backend=entry.backend)
+                DriverNode(
+                    bus,
+                    kind,
+                    plugin_device,
+                    backend=entry.backend,
+                    lamp_policy=self.config.lamp_policy,
+                )
             )
 
     async def _load_scenario(self, scenario: str, seed: int) -> None:

@@ -158,7 +158,14 @@ async def serve_driver(
             await stack.enter_async_context(cell)
             device: Lifecycle = getattr(cell, kind)
             await stack.enter_async_context(
-                DriverNode(bus, kind, device, backend="mock", enter=False)
+                DriverNode(
+                    bus,
+                    kind,
+                    device,
+                    backend="mock",
+                    enter=False,
+                    lamp_policy=node_config.lamp_policy,
+                )
             )
             if kind == "arm":
                 serve_truth(bus, SimulatedTruth(cell))
@@ -168,6 +175,8 @@ async def serve_driver(
             except PluginError as exc:
                 raise InputError(f"drivers.{kind}: {exc}") from None
             device = cls(**entry.params)
-            await stack.enter_async_context(DriverNode(bus, kind, device, backend=backend))
+            await stack.enter_async_context(
+                DriverNode(bus, kind, device, backend=backend, lamp_policy=node_config.lamp_policy)
+            )
         logger.info("serving %s (%s) for cell %r", kind, backend, node_config.cell)
         await stop.wait()
