@@ -4,7 +4,8 @@ Key space (docs/architecture.md, "The Zenoh key space"):
 ``clutterscope/<cell>/<component>/...`` with ``state`` (publication, retained by a queryable
 on the same key), ``rpc/<verb>`` (queryable, JSON in, JSON or bytes out, errors as error
 replies with a code and a message), ``events`` (publication, JSON), ``data/<stream>``
-(publication, binary frames) and the liveliness token ``alive/<kind>/<version>``.
+(publication, binary frames) and the liveliness token ``alive/<kind>/<version>[/<id>]``
+(a driver node adds its incarnation).
 
 Zenoh runs its callbacks on its own threads, and `Session.get` blocks the calling thread
 until its replies are in or its timeout passes. So every callback here only copies the

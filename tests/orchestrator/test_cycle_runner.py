@@ -249,6 +249,14 @@ async def test_estop_during_a_push_stops_the_arm_and_latches_until_reset(
     assert runner.state is S.IDLE
 
 
+async def test_an_estop_with_no_cycle_applies_the_lamp_policy(make_runner, drivers):
+    runner = make_runner(lamp_policy="off_on_fault")
+    await drivers.lamp.ensure_on()
+    await runner.estop("big red button, idle")
+    assert runner.state is S.ESTOPPED
+    assert not drivers.lamp.state.on  # an e-stop is a fault: no 250 W lamp left on
+
+
 async def test_a_failing_stage_faults_the_cycle_keeps_the_partial_run_and_reset_recovers(
     make_runner, stages
 ):
