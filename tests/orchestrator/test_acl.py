@@ -332,6 +332,34 @@ def test_driver_publications_reach_viewers_but_not_for_the_orchestrator(
         subscriber.undeclare()
 
 
+def test_a_driver_hears_the_orchestrators_liveliness_and_events(
+    cell: Cell, daemon: zenoh.Session, driver: zenoh.Session
+) -> None:
+    # A node brings its device to rest when the orchestrator's token goes, and a lamp node
+    # hears an e-stop on the orchestrator's events: both must reach a driver.
+    events: list[str] = []
+    tokens: list[str] = []
+    subscriber = driver.declare_subscriber(
+        f"{CELL}/orchestrator/events", lambda s: events.append(s.payload.to_string())
+    )
+    watcher = driver.liveliness().declare_subscriber(
+        f"{CELL}/orchestrator/alive/**", lambda s: tokens.append(str(s.key_expr)), history=True
+    )
+    token = daemon.liveliness().declare_token(f"{CELL}/orchestrator/alive/orchestrator/1")
+    try:
+
+        def publish() -> bool:
+            daemon.put(f"{CELL}/orchestrator/events", "estop")
+            return bool(events) and bool(tokens)
+
+        _eventually(publish, "the driver hears the orchestrator")
+        assert tokens[0] == f"{CELL}/orchestrator/alive/orchestrator/1"
+    finally:
+        token.undeclare()
+        watcher.undeclare()
+        subscriber.undeclare()
+
+
 # --- TLS ----------------------------------------------------------------------------------
 
 

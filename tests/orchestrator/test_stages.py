@@ -313,7 +313,10 @@ async def test_a_disk_slower_than_the_camera_fails_the_scan_with_its_cause(tmp_p
         monkeypatch.setattr(
             _acquire, "EnviLineWriter", functools.partial(EnviLineWriter, max_behind=8)
         )
-        cause = r"scan pass 0: line seq \d+: line writer envi-pass_0 for .*pass_0\.bil is 8 lines"
+        cause = (
+            r"scan pass 0: line 8 \(seq \d+\): "
+            r"line writer envi-pass_0 for .*pass_0\.bil is 8 lines"
+        )
         with pytest.raises(StageError, match=cause):
             await run_stage(ctx, "scan")
         assert not cell.rail.moving
