@@ -60,17 +60,36 @@ class BusFollower:
         self._rail: dict[str, Any] = {}
         self._arm: dict[str, Any] = {}
         self._lamp: dict[str, Any] = {}
+        self._gone: set[Any] = set()  # incarnations of followed nodes whose token went
         self._tasks = TaskSet("bus follower")
         for name, target in (("rail", self._rail), ("arm", self._arm), ("lamp", self._lamp)):
             sub = bus.subscribe(bus.key(name, "state"), _state, maxsize=2)
             self._tasks.spawn(self._follow(sub, target), name=f"follow-{name}")
+            tokens = bus.watch_liveliness(bus.key(name, "alive", "**"))
+            self._tasks.spawn(self._watch(tokens, target), name=f"watch-{name}")
 
-    @staticmethod
-    async def _follow(sub: Any, target: dict[str, Any]) -> None:
+    async def _follow(self, sub: Any, target: dict[str, Any]) -> None:
         async for state in sub:
-            if isinstance(state, dict):
+            if isinstance(state, dict) and state.get("incarnation") not in self._gone:
                 target.clear()
                 target.update(state)
+
+    async def _watch(self, tokens: Any, target: dict[str, Any]) -> None:
+        """A followed node's token gone: its device is at rest, whatever it last published.
+
+        A rail node killed mid-move publishes no last state; carried forward, its last
+        `moving: true` would have this camera stream lines of a carriage that no longer moves.
+        """
+        async for key, alive in tokens:
+            if alive:
+                continue
+            held = target.get("incarnation")
+            if held is not None:
+                if key.rsplit("/", 1)[-1] != str(held):
+                    continue  # the token of another incarnation than the one followed
+                self._gone.add(held)  # its late publications are void too
+            at_rest = {"moving": False, "velocity": 0.0, "target": None}
+            target.update({k: v for k, v in at_rest.items() if k in target})
 
     async def aclose(self) -> None:
         """Stop following (the subscriptions end with the bus)."""

@@ -458,3 +458,25 @@ def test_a_restarted_daemon_mends_the_runs_a_crash_left(tmp_path):
     assert record["stages"]["scan"]["status"] == "interrupted"
     header = run.path / "scan" / "pass_0.hdr"
     assert "lines = 42" in header.read_text()
+
+
+async def test_a_split_cells_camera_stops_following_a_killed_rail_node(two_buses):
+    from clutterscope.orchestrator.daemon._driver_serve import BusFollower
+
+    server, client = two_buses
+    follower = BusFollower(client)
+    try:
+        token = server.declare_token(server.key("rail", "alive", "rail", "1", "77"))
+        state = server.publisher(server.key("rail", "state"))
+        moving = {"kind": "rail", "incarnation": 77, "position": 0.1, "velocity": 0.01}
+        moving |= {"target": 0.9, "moving": True}
+        state.put(json.dumps({**moving, "time": time.time()}))
+        await eventually(lambda: follower.moving)
+        server.withdraw(token)  # killed: no last state, only the token's loss
+        await eventually(lambda: not follower.moving)
+        state.put(json.dumps({**moving, "time": time.time()}))  # late, of the dead node
+        await asyncio.sleep(0.3)
+        assert not follower.moving
+        assert follower.position == pytest.approx(0.1)
+    finally:
+        await follower.aclose()
