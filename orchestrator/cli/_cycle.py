@@ -464,6 +464,10 @@ def _cmd_cycle_watch(args: argparse.Namespace) -> int:
     return 0
 
 
+_DRIVER_FIELDS = ("status", "on", "warm", "position", "moving", "homed", "protective_stop", "busy")
+"""The state fields `drivers` prints; `status` says "gone" for a node whose token went."""
+
+
 def _cmd_drivers(args: argparse.Namespace) -> int:
     reply = _call(args, "drivers")
     if args.json:
@@ -472,11 +476,7 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
     for kind, info in reply["drivers"].items():
         health = "alive" if info["alive"] else "LOST"
         state = info.get("state", {})
-        detail = ", ".join(
-            f"{k}={v}"
-            for k, v in state.items()
-            if k in ("on", "warm", "position", "moving", "homed", "protective_stop", "busy")
-        )
+        detail = ", ".join(f"{k}={v}" for k, v in state.items() if k in _DRIVER_FIELDS)
         print(f"{kind:10s} {health:6s} {info['backend']}/{info['node']}  {detail}")
     return 0
 

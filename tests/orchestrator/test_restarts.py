@@ -323,6 +323,19 @@ async def test_a_restarted_nodes_job_never_takes_the_dead_nodes_late_result(orch
             await new_bus.__aexit__(None, None, None)
 
 
+async def _drivers_reply(bus: Bus, proxies: dict) -> dict:
+    """The daemon's `drivers` verb over these proxies."""
+    from clutterscope.orchestrator.bus import Request
+    from clutterscope.orchestrator.config import default_config
+    from clutterscope.orchestrator.daemon import Daemon
+    from clutterscope.plugins import load_registry
+
+    daemon = Daemon(default_config(), registry=load_registry(entry_points=False))
+    daemon.bus = bus
+    daemon._proxies = proxies
+    return await daemon._drivers(Request("drivers", {}))
+
+
 async def test_a_killed_nodes_device_is_gone_not_moving_and_its_late_states_are_ignored(
     orchestrator_bus,
 ):
@@ -342,6 +355,11 @@ async def test_a_killed_nodes_device_is_gone_not_moving_and_its_late_states_are_
             assert not proxy.alive
             assert not proxy.moving  # the token's loss is the last word, not `moving: true`
             assert proxy.state["status"] == "gone" and proxy.state["busy"] == []
+            # What `clutterscope drivers` prints: lost, and not moving.
+            reply = await _drivers_reply(client, {"rail": proxy})
+            assert reply["drivers"]["rail"]["alive"] is False
+            assert reply["drivers"]["rail"]["state"]["moving"] is False
+            assert reply["drivers"]["rail"]["state"]["status"] == "gone"
             # A publication of the dead incarnation still in flight changes nothing.
             other = await Bus(loopback(connect=[port]), "test").__aenter__()
             await asyncio.sleep(0.3)
