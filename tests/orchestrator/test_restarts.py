@@ -498,3 +498,31 @@ async def test_a_split_cells_camera_stops_following_a_killed_rail_node(two_buses
         assert follower.position == pytest.approx(0.1)
     finally:
         await follower.aclose()
+
+
+async def test_a_node_back_before_its_old_tokens_loss_arrived_is_followed_not_lost(
+    orchestrator_bus,
+):
+    # A SIGKILLed node's token goes only when the link's loss is detected (seconds); a node
+    # restarted meanwhile declares its new incarnation's token first.
+    client, port = orchestrator_bus
+    old_bus = await Bus(loopback(connect=[port]), "test").__aenter__()
+    new_bus = await Bus(loopback(connect=[port]), "test").__aenter__()
+    await asyncio.sleep(0.3)
+    old = DriverNode(old_bus, "rail", FakeRail(), backend="fake")
+    await old.__aenter__()
+    try:
+        async with PROXIES["rail"](client) as proxy:
+            move = asyncio.create_task(proxy.move_to(0.5, 0.1, timeout=5.0))
+            await eventually(lambda: old.device.moving and proxy._waiters)
+            new_bus.declare_token(new_bus.key("rail", "alive", "rail", "1", "4242"))
+            with pytest.raises(DriverConnectError, match="restarted") as lost:
+                await move
+            assert lost.value.code == "connection_lost"
+            assert proxy.alive
+            await _kill(old_bus, old)  # now the old token's loss arrives: no news
+            await asyncio.sleep(0.5)
+            assert proxy.alive and proxy._incarnation == 4242
+    finally:
+        await _reap(old)
+        await new_bus.__aexit__(None, None, None)
