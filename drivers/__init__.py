@@ -18,6 +18,7 @@ from ._limits import ArmLimits, LimitedArm, LimitedRail, RailLimits, with_limits
 from ._protocol import (
     DEFAULT_TIMEOUT,
     LINE_BANDS,
+    LINE_MAX_COUNT,
     LINE_PIXELS,
     Arm,
     DeviceKind,
@@ -52,6 +53,7 @@ __all__ = [
     "with_limits",
     "DEFAULT_TIMEOUT",
     "LINE_BANDS",
+    "LINE_MAX_COUNT",
     "LINE_PIXELS",
     "POSITION_LIMITS",
     "RAIL_TRAVEL",

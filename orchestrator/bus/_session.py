@@ -4,7 +4,8 @@ Key space (docs/architecture.md, "The Zenoh key space"):
 ``clutterscope/<cell>/<component>/...`` with ``state`` (publication, retained by a queryable
 on the same key), ``rpc/<verb>`` (queryable, JSON in, JSON or bytes out, errors as error
 replies with a code and a message), ``events`` (publication, JSON), ``data/<stream>``
-(publication, binary frames) and the liveliness token ``alive/<kind>/<version>``.
+(publication, binary frames) and the liveliness token ``alive/<kind>/<version>[/<id>]``
+(a driver node adds its incarnation).
 
 Zenoh runs its callbacks on its own threads, and `Session.get` blocks the calling thread
 until its replies are in or its timeout passes. So every callback here only copies the
@@ -466,6 +467,15 @@ class Bus:
         token = self.session.liveliness().declare_token(key)
         self._declared.append(token)
         return token
+
+    def withdraw(self, token: zenoh.LivelinessToken) -> None:
+        """Withdraw a token of `declare_token` before the bus closes (a node that leaves)."""
+        if token in self._declared:
+            self._declared.remove(token)
+        try:
+            token.undeclare()  # type: ignore[no-untyped-call]
+        except zenoh.ZError as error:
+            logger.debug("withdrawing a token: %s", error)
 
     def publisher(self, key: str, *, reliable: bool = False) -> zenoh.Publisher:
         """A publisher on `key`: `reliable` blocks under congestion instead of dropping."""
