@@ -199,7 +199,9 @@ class FakeArm(_Device):
     base_T_tool = np.eye(4)  # noqa: N815 -- frames naming
 
 
-async def test_a_line_above_the_sensors_maximum_faults_the_sweep_naming_pass_and_line(tmp_path):
+async def test_a_line_above_the_sensors_maximum_faults_the_sweep_naming_pass_and_line(
+    tmp_path, monkeypatch
+):
     from types import SimpleNamespace
 
     from clutterscope.orchestrator.cycle import _acquire
@@ -211,6 +213,9 @@ async def test_a_line_above_the_sensors_maximum_faults_the_sweep_naming_pass_and
     hot = good_counts()
     hot[100, 5] = LINE_MAX_COUNT + 1
     camera = FakePushbroom([good_counts(), good_counts(), good_counts(), hot])
+    # The sweep's safety check needs a cell model these fakes do not have; it has its own
+    # tests (test_safety.py), this one is about the line.
+    monkeypatch.setattr(_acquire, "check_rail_move", lambda *args: None)
     ctx = SimpleNamespace(
         drivers=SimpleNamespace(rail=rail, pushbroom=camera, arm=FakeArm()),
         settings=SimpleNamespace(line_timeout=5.0, sweep_margin=5.0),
