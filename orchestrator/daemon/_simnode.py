@@ -51,23 +51,16 @@ def simulated_cell(
     """
     from clutterscope.drivers.mock import SimulatedCell
 
-    if sim.lamp_time_constant is None:
-        return SimulatedCell(
-            sim.scenario,
-            sim.seed,
-            time_scale=sim.time_scale,
-            follow=follow,
-            faults=faults,
-            geometry=geometry,
-        )
+    # The lamp's time constant is the mock's own default unless the configuration sets one.
+    lamp = {} if sim.lamp_time_constant is None else {"lamp_time_constant": sim.lamp_time_constant}
     return SimulatedCell(
         sim.scenario,
         sim.seed,
         time_scale=sim.time_scale,
         follow=follow,
-        geometry=geometry,
         faults=faults,
-        lamp_time_constant=sim.lamp_time_constant,
+        geometry=geometry,
+        **lamp,
     )
 
 
