@@ -142,6 +142,8 @@ class Result:
     moving_after: list[str] = field(default_factory=list)
     lamp_on_after: bool | None = None
     run_json_ok: bool = False
+    backstop_events: list[str] = field(default_factory=list)
+    """run.json's events of a backstop that could not act (a stop or the lamp's switch-off)."""
     run_json_error: str | None = None
     headers_checked: int = 0
     header_problems: list[str] = field(default_factory=list)
@@ -360,6 +362,11 @@ async def run_case(case: Case, root: Path, *, after: int = 3) -> Result:
             opened = RunStore.open(run_path)
             result.run_json_ok = True
             result.record_cause = opened.record.get("cause")
+            result.backstop_events = [
+                f"{e['kind']}: {one_line(e['message'], 200)}"
+                for e in opened.record.get("events", [])
+                if e.get("kind") in ("stop_failed", "lamp_off_failed")
+            ]
         except Exception as exc:  # any reason it does not open is the finding
             result.run_json_error = one_line(f"{type(exc).__name__}: {exc}", 200)
         result.headers_checked, result.header_problems = check_headers(run_path)
@@ -400,7 +407,11 @@ def _stop(r: Result) -> str:
 def _lamp(r: Result) -> str:
     if r.lamp_on_after is None:
         return "?"
-    return "on (AGAINST POLICY)" if r.lamp_on_after else "off"
+    if not r.lamp_on_after:
+        return "off"
+    if any(e.startswith("lamp_off_failed") for e in r.backstop_events):
+        return "ON against policy: its switch-off failed (run.json event lamp_off_failed)"
+    return "ON against policy (not in run.json)"
 
 
 def _headers(r: Result) -> str:
