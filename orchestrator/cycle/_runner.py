@@ -477,6 +477,14 @@ class CycleRunner:
                 await self.drivers.lamp.ensure_off(timeout=self.stop_timeout)
         except (DriverError, TimeoutError, RuntimeError) as exc:
             logger.error("lamp policy %s: switching off failed: %s", self.lamp_policy, exc)
+            # In the record too, as a failed stop is: a lamp left on against the policy
+            # (its connection lost, say) is the operator's to switch off, and run.json is
+            # where they look.
+            if self.run is not None:
+                self.run.add_event(
+                    "lamp_off_failed",
+                    f"lamp policy {self.lamp_policy}: switching off failed: {exc}",
+                )
 
     # -- interlocks ----------------------------------------------------------------------
 
