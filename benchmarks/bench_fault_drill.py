@@ -40,12 +40,12 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from clutterscope.orchestrator import Daemon, DaemonClient, RunStore, serving_daemon
+from clutterscope.orchestrator import Daemon, DaemonClient, DaemonConfig, RunStore, serving_daemon
 from clutterscope.orchestrator.config import ZenohSettings, default_config, zenoh_config
 from clutterscope.perception import ScanFormatError, open_envi
 
@@ -130,6 +130,8 @@ class Result:
     """What one drill measured."""
 
     case: Case
+    run_path: str | None = None
+    """The faulted run's folder (removed with the drill's folder by the benchmark)."""
     fired: bool = False
     fired_in: str | None = None
     moving_at_fault: list[str] = field(default_factory=list)
@@ -304,7 +306,7 @@ async def _recover(client: DaemonClient) -> None:
         await client.call("reset")
 
 
-def _config(runs: Path, endpoint: str, overrides: list[str]) -> Any:
+def _config(runs: Path, endpoint: str, overrides: list[str]) -> DaemonConfig:
     base = ["lamp_policy=off_on_fault", f"run_store.path={runs}", *overrides]
     config = default_config().with_overrides(base)
     return config.model_copy(update={"zenoh": ZenohSettings(listen=[endpoint])})
@@ -313,7 +315,7 @@ def _config(runs: Path, endpoint: str, overrides: list[str]) -> Any:
 @contextlib.asynccontextmanager
 async def _daemon_and_client(
     runs: Path, endpoint: str, overrides: list[str]
-) -> Any:  # AsyncIterator[tuple[Daemon, DaemonClient]]
+) -> AsyncIterator[tuple[Daemon, DaemonClient]]:
     config = _config(runs, endpoint, overrides)
     async with serving_daemon(config) as daemon:
         client_config = zenoh_config(ZenohSettings(listen=[], connect=[endpoint]))
@@ -358,6 +360,7 @@ async def run_case(case: Case, root: Path, *, after: int = 3) -> Result:
             | {k for k in ("arm", "rail") if getattr(daemon.cell, k).moving}
         )
         run_path = Path(end["path"])
+        result.run_path = str(run_path)
         try:
             opened = RunStore.open(run_path)
             result.run_json_ok = True
@@ -381,7 +384,6 @@ async def run_case(case: Case, root: Path, *, after: int = 3) -> Result:
         # The disconnected device object never comes back (see the module doc): a restart
         # without the fault stands for the node reconnecting.
         result.restarted = True
-        shutil.rmtree(runs, ignore_errors=True)
         async with _daemon_and_client(runs, endpoint, []) as (_daemon, client):
             await _next_cycles(client, result, after)
     result.seconds = time.perf_counter() - started

@@ -16,6 +16,7 @@ import json
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import pytest
 
@@ -36,18 +37,22 @@ def _load_drill() -> ModuleType:
 
 drill = _load_drill()
 
-# (device, fault, what run.json's cause must say, ENVI files at least on disk by the fault)
+# (device, fault, what run.json's cause must say, ENVI files at least on disk by the fault).
+# One fault per device, each kind of fault at least once, and a bad-data case; the lamp's
+# disconnect is its own test below (nothing can switch a disconnected lamp off).
 SUBSET = [
     ("lamp", "hang", "wait_for_warm did not complete within", 0),
     ("rail", "fail", "mock-rail: move_to failed (injected on call 7)", 3),
     ("pushbroom", "hang", "mock-pushbroom: lines did not complete within", 3),
     ("tof", "disconnect", "mock-tof: connection lost (injected on call 1, capture)", 2),
     ("arm", "fail", "mock-arm: move_line failed (injected on call 1)", 3),
-    ("pushbroom", "bad data", "line seq 60: counts must have shape (640, 273), got (640, 272)", 3),
+    # The seq in the message is the camera's line number, not the fault's call number: the
+    # counter also counts an exposure a rail stop cut short (no line), so they may differ.
+    ("pushbroom", "bad data", "counts must have shape (640, 273), got (640, 272)", 3),
 ]
 
 
-def _case(device: str, fault: str) -> object:
+def _case(device: str, fault: str) -> Any:  # a drill.Case (the module is loaded by path)
     [case] = [
         c
         for c in drill.cases()
@@ -74,8 +79,8 @@ def test_a_fault_fails_the_cycle_safely_and_the_next_cycle_succeeds(
     assert r.state_after == "FAULTED"
     # run.json itself (not only the daemon's reply) opens and carries the injected cause.
     assert r.run_json_ok, r.run_json_error
-    [run_json] = (tmp_path / "runs").glob("*/run.json")
-    record = json.loads(run_json.read_text())
+    assert r.run_path is not None and Path(r.run_path).parent == tmp_path / "runs"
+    record = json.loads((Path(r.run_path) / "run.json").read_text())
     assert record["status"] == "failed" and cause in record["cause"]
     assert record["drivers"][device]["params"]["faults"][case.knob] == case.call
     # Motion stopped (timed from the fault by the cell's own states), and stays stopped.
