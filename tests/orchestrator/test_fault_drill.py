@@ -40,9 +40,9 @@ drill = _load_drill()
 # (device, fault, what run.json's cause must say, ENVI files at least on disk by the fault).
 # One fault per device, each kind of fault at least once, and a bad-data case; the lamp's
 # disconnect is its own test below (nothing can switch a disconnected lamp off).
+# One case per kind of fault, on the devices where it means most (a moving rail under a hung
+# camera, an arm failing mid-push); the benchmark runs every device x fault.
 SUBSET = [
-    ("lamp", "hang", "wait_for_warm did not complete within", 0),
-    ("rail", "fail", "mock-rail: move_to failed (injected on call 7)", 3),
     ("pushbroom", "hang", "mock-pushbroom: lines did not complete within", 3),
     ("tof", "disconnect", "mock-tof: connection lost (injected on call 1, capture)", 2),
     ("arm", "fail", "mock-arm: move_line failed (injected on call 1)", 3),
