@@ -101,48 +101,19 @@ def check_plan(plan: PushPlan, envelope: SafetyEnvelope) -> SafetyVerdict:
     if trajectory is None or trajectory.times.size == 0:
         return SafetyVerdict(False, ("the plan has no trajectory",))
     cell = envelope.cell
-    tol = envelope.position_tolerance
     times, joints = trajectory.times, trajectory.joints
-    reasons: list[str] = []
     if joints.ndim != 2 or joints.shape != (times.size, 7) or not np.all(np.isfinite(joints)):
         return SafetyVerdict(False, ("the trajectory is not a finite (K, 7) joint array",))
     if times.size > 1 and not np.all(np.diff(times) > 0.0):
         return SafetyVerdict(False, ("the trajectory's times do not strictly increase",))
 
     tip, links = _tip_and_links(envelope, joints)
-    low, high = np.asarray(cell.workspace_min) - tol, np.asarray(cell.workspace_max) + tol
-    outside = np.any((tip < low) | (tip > high), axis=1)
-    if outside.any():
-        k = int(np.argmax(outside))
-        reasons.append(
-            f"tip leaves the workspace box at t = {times[k]:.3f} s "
-            f"({trajectory.segments[k]}, tip at {np.round(tip[k], 4).tolist()} m)"
-        )
-    height = tip[:, 2] - cell.table_height
-    pushing = trajectory.mask(Segment.PUSH)
-    floor = np.where(pushing, envelope.push_height, envelope.clearance) - tol
-    low_tip = height < floor
-    if low_tip.any():
-        k = int(np.argmax(low_tip))
-        reasons.append(
-            f"tip {1000 * height[k]:.1f} mm above the table at t = {times[k]:.3f} s "
-            f"({trajectory.segments[k]}), below the {1000 * (floor[k] + tol):.1f} mm allowed"
-        )
-    link_height = links[:, :, 2] - cell.table_height
-    low_link = link_height < envelope.link_clearance - tol
-    if low_link.any():
-        k, frame = (int(i) for i in np.unravel_index(int(np.argmax(low_link)), low_link.shape))
-        reasons.append(
-            f"joint frame {frame} {1000 * link_height[k, frame]:.1f} mm above the table at "
-            f"t = {times[k]:.3f} s ({trajectory.segments[k]}), below the table clearance"
-        )
-    reasons.extend(_keep_out_reasons(envelope, tip, links, [f"t = {t:.3f} s" for t in times]))
-    beyond = (joints < cell.lower_limits) | (joints > cell.upper_limits)
-    if beyond.any():
-        k, j = (int(i) for i in np.unravel_index(int(np.argmax(beyond)), beyond.shape))
-        reasons.append(
-            f"joint {_JOINTS[j]} at {joints[k, j]:.4f} beyond its limits at t = {times[k]:.3f} s"
-        )
+    where = [
+        f"t = {t:.3f} s ({segment})" for t, segment in zip(times, trajectory.segments, strict=True)
+    ]
+    # Only the push itself may go down to the push height.
+    floor = np.where(trajectory.mask(Segment.PUSH), envelope.push_height, envelope.clearance)
+    reasons = _pose_reasons(envelope, joints, tip, links, where, floor, "allowed")
     straight = trajectory.mask(Segment.DESCEND) | trajectory.mask(Segment.PUSH)
     if times.size > 1 and straight[1:].any():
         # Straight segments are sent as moveL at their peak tip speed: it must be allowed.
@@ -194,25 +165,45 @@ def check_path(envelope: SafetyEnvelope, joints: npt.ArrayLike) -> SafetyVerdict
     path = np.atleast_2d(np.asarray(joints, dtype=float))
     if path.ndim != 2 or path.shape[1] != 7 or not np.all(np.isfinite(path)):
         return SafetyVerdict(False, ("the motion is not a finite (K, 7) joint array",))
-    cell = envelope.cell
-    tol = envelope.position_tolerance
     tip, links = _tip_and_links(envelope, path)
     where = [f"sample {k} of {len(path)}" for k in range(len(path))]
-    reasons: list[str] = []
+    floor = np.full(len(path), envelope.clearance)
+    reasons = _pose_reasons(envelope, path, tip, links, where, floor, "clearance")
+    return SafetyVerdict(not reasons, tuple(reasons))
+
+
+def _pose_reasons(
+    envelope: SafetyEnvelope,
+    joints: FloatArray,
+    tip: FloatArray,
+    links: FloatArray,
+    where: list[str],
+    floor: FloatArray,
+    floor_name: str,
+) -> list[str]:
+    """The rules on every sampled pose, each with the first sample that breaks it.
+
+    The tip inside the workspace box and above `floor` (per sample, m above the table), every
+    joint frame above the table, no tip or frame in a keep-out box, rail and joints within
+    their limits.
+    """
+    cell = envelope.cell
+    tol = envelope.position_tolerance
+    reasons = []
     low, high = np.asarray(cell.workspace_min) - tol, np.asarray(cell.workspace_max) + tol
     outside = np.any((tip < low) | (tip > high), axis=1)
     if outside.any():
         k = int(np.argmax(outside))
         reasons.append(
-            f"tip leaves the workspace box at {where[k]} (tip at {np.round(tip[k], 4).tolist()} m)"
+            f"tip leaves the workspace box at {where[k]}: tip at {np.round(tip[k], 4).tolist()} m"
         )
     height = tip[:, 2] - cell.table_height
-    low_tip = height < envelope.clearance - tol
+    low_tip = height < floor - tol
     if low_tip.any():
         k = int(np.argmax(low_tip))
         reasons.append(
             f"tip {1000 * height[k]:.1f} mm above the table at {where[k]}, below the "
-            f"{1000 * envelope.clearance:.1f} mm clearance"
+            f"{1000 * floor[k]:.1f} mm {floor_name}"
         )
     link_height = links[:, :, 2] - cell.table_height
     low_link = link_height < envelope.link_clearance - tol
@@ -223,11 +214,11 @@ def check_path(envelope: SafetyEnvelope, joints: npt.ArrayLike) -> SafetyVerdict
             f"{where[k]}, below the table clearance"
         )
     reasons.extend(_keep_out_reasons(envelope, tip, links, where))
-    beyond = (path < cell.lower_limits - 1e-9) | (path > cell.upper_limits + 1e-9)
+    beyond = (joints < cell.lower_limits - 1e-9) | (joints > cell.upper_limits + 1e-9)
     if beyond.any():
         k, j = (int(i) for i in np.unravel_index(int(np.argmax(beyond)), beyond.shape))
-        reasons.append(f"joint {_JOINTS[j]} at {path[k, j]:.4f} beyond its limits at {where[k]}")
-    return SafetyVerdict(not reasons, tuple(reasons))
+        reasons.append(f"joint {_JOINTS[j]} at {joints[k, j]:.4f} beyond its limits at {where[k]}")
+    return reasons
 
 
 def _keep_out_reasons(

@@ -49,7 +49,6 @@ from ._context import (
     unwrap_group,
     white_sweep,
 )
-from ._preflight import WHITE_SPARE_LINES
 from ._truth import PassTruthSource
 
 # The white reference must be clearly brighter than the dark one; less means the lamp is off
@@ -278,9 +277,7 @@ async def _white_reference(
     """Sweep slowly over the white tile, keeping `reference_lines` lines."""
     s = ctx.settings
     n = s.reference_lines
-    pose, rail_end, speed = white_sweep(
-        s, ctx.geometry, ctx.line_intrinsics.line_period, WHITE_SPARE_LINES
-    )
+    pose, rail_end, speed = white_sweep(s, ctx.geometry, ctx.line_intrinsics.line_period)
     x, y = s.white_tile
     half = s.white_sweep / 2.0
     q = solve_ik(ctx, pose.base_T_tool, ctx.drivers.arm.joints, "the white reference pose")

@@ -226,17 +226,22 @@ def home_pose(ctx: CycleContext) -> tuple[float, FloatArray]:
     return rail, solve_ik(ctx, pose, HOME_JOINTS, "the ToF home pose")
 
 
+# Extra exposures of travel on the white sweep, so it yields `reference_lines` lines before
+# the rail stops.
+WHITE_SPARE_LINES = 4
+
+
 def white_sweep(
-    settings: CycleSettings, geometry: CellGeometry, line_period: float, spare_lines: int
+    settings: CycleSettings, geometry: CellGeometry, line_period: float
 ) -> tuple[ScanPose, float, float]:
     """The white reference's sweep: its scan pose, the rail's end and the rail speed.
 
     The camera is held over the tile as for a pass, `settings.white_sweep` long, slow enough
-    for `reference_lines` lines and `spare_lines` more.
+    for `reference_lines` lines and `WHITE_SPARE_LINES` more.
     """
     x, y = settings.white_tile
     half = settings.white_sweep / 2.0
-    speed = settings.white_sweep / ((settings.reference_lines + spare_lines) * line_period)
+    speed = settings.white_sweep / ((settings.reference_lines + WHITE_SPARE_LINES) * line_period)
     pose = geometry.scan_pose(
         PassPlan(x=x, y_start=y + half, n_lines=2, height=settings.scan_height, speed=speed)
     )

@@ -18,10 +18,7 @@ from clutterscope.planners import Box, SafetyEnvelope, check_path
 from ..config import CycleSettings, SafetyConfig
 from ._context import envelope_of, joint_move_reasons, pass_plans, rail_move_reasons, white_sweep
 
-__all__ = ["WHITE_SPARE_LINES", "preflight"]
-
-WHITE_SPARE_LINES = 4
-"""Extra exposures of travel on the white sweep (as the prepare stage sweeps)."""
+__all__ = ["preflight"]
 
 
 def preflight(
@@ -53,14 +50,15 @@ def preflight(
     at_home = np.r_[home_rail, q_home]
     reasons += [f"the ToF home pose: {r}" for r in check_path(env, at_home).reasons]
     reasons += [f"rail moves: {r}" for r in _speed_reasons(env, settings.move_speed, "move_speed")]
-    white, white_end, white_speed = white_sweep(settings, geometry, line_period, WHITE_SPARE_LINES)
+    white, white_end, white_speed = white_sweep(settings, geometry, line_period)
     visits = [("the white reference", white, white_end, white_speed)]
     try:
         plans = pass_plans(settings, seed, line_period=line_period)
     except ValueError as exc:
         return [*reasons, str(exc)]
-    visits += [(f"pass {k}", geometry.scan_pose(p), geometry.scan_pose(p).rail_end, p.speed)
-               for k, p in enumerate(plans)]  # fmt: skip
+    for k, plan in enumerate(plans):
+        pose = geometry.scan_pose(plan)
+        visits.append((f"pass {k}", pose, pose.rail_end, plan.speed))
     for label, pose, rail_end, speed in visits:
         reasons += _visit(env, kinematics, at_home, q_home, settings, label, pose, rail_end, speed)
     return reasons
